@@ -1,0 +1,110 @@
+"""torch CPU tensors <-> OpenCL buffers.
+
+Where the device shares host memory, a contiguous CPU tensor is wrapped in place
+(``USE_HOST_PTR``: no copy). Elsewhere inputs are copied to the device and outputs copied
+back when the ``Transfer`` closes. Either way, kernels see plain buffers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+import torch
+
+from gavatar_cl.cl import timing
+from gavatar_cl.cl.device import Runtime
+
+_ALIGN = 64
+
+
+class Transfer:
+    """Scope of one op call: bridges tensors, launches kernels, syncs outputs on exit.
+
+    >>> with Transfer(rt) as tr:
+    ...     a = tr.input(x); out = tr.output(y)
+    ...     tr.launch("blend", k, gsize, lsize, a, out)
+    """
+
+    def __init__(self, rt: Runtime):
+        self.rt = rt
+        self._outputs: list[tuple[torch.Tensor, cl.Buffer, torch.Tensor | None]] = []
+        self._keep: list = []
+
+    def __enter__(self) -> Transfer:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        q = self.rt.queue
+        if exc_type is None:
+            for tensor, buf, staging in self._outputs:
+                if staging is not None:
+                    cl.enqueue_copy(q, staging.numpy(), buf, is_blocking=False)
+                elif not self.rt.is_cpu:
+                    # Mapping is the portable way to make device writes visible in host
+                    # memory (integrated GPUs); CPU devices write the host pages directly.
+                    arr, _ = cl.enqueue_map_buffer(
+                        q, buf, cl.map_flags.READ, 0, (max(tensor.numel(), 1),),
+                        _np_dtype(tensor), is_blocking=False,
+                    )
+                    self._keep.append(arr)
+        q.finish()
+        if exc_type is None:
+            for tensor, _, staging in self._outputs:
+                if staging is not None:
+                    tensor.copy_(staging)
+        self._outputs.clear()
+        self._keep.clear()
+
+    def _wrap(self, t: torch.Tensor, write: bool) -> cl.Buffer:
+        if t.device.type != "cpu":
+            raise ValueError(f"OpenCL backend takes CPU tensors, got one on {t.device}")
+        if not t.is_contiguous():
+            raise ValueError("internal: tensor must be contiguous before bridging")
+        if t.numel() == 0:
+            return self.rt.dummy
+        mf = cl.mem_flags
+        host = t.detach()
+        if self.rt.zero_copy and host.data_ptr() % _ALIGN == 0:
+            flags = (mf.READ_WRITE if write else mf.READ_ONLY) | mf.USE_HOST_PTR
+            buf = cl.Buffer(self.rt.context, flags, hostbuf=host.numpy())
+            self._keep.append(host)
+            if write:
+                self._outputs.append((t, buf, None))
+            return buf
+        if write:
+            buf = cl.Buffer(self.rt.context, mf.READ_WRITE, t.numel() * t.element_size())
+            self._outputs.append((t, buf, torch.empty_like(host)))
+            return buf
+        return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
+                         hostbuf=host.contiguous().numpy())
+
+    def input(self, t: torch.Tensor) -> cl.Buffer:
+        """A read-only buffer holding ``t``."""
+        return self._wrap(t, write=False)
+
+    def output(self, t: torch.Tensor) -> cl.Buffer:
+        """A buffer whose contents end up in ``t`` when the transfer closes."""
+        return self._wrap(t, write=True)
+
+    def launch(self, stage: str, kernel: cl.Kernel, gsize, lsize, *args) -> cl.Event:
+        """Enqueue ``kernel``; the event is noted for ``timing.record`` under ``stage``."""
+        ev = kernel(self.rt.queue, tuple(int(g) for g in gsize),
+                    None if lsize is None else tuple(int(v) for v in lsize), *args)
+        timing.note(stage, ev)
+        return ev
+
+
+def _np_dtype(t: torch.Tensor):
+    return torch.empty(0, dtype=t.dtype).numpy().dtype
+
+
+def round_up(n: int, m: int) -> int:
+    return ((int(n) + m - 1) // m) * m
+
+
+def i32(x) -> np.int32:
+    return np.int32(x)
+
+
+def f32(x) -> np.float32:
+    return np.float32(x)

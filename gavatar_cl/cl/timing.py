@@ -1,0 +1,41 @@
+"""Per-stage kernel timing from OpenCL profiling events (used by bench/)."""
+
+from __future__ import annotations
+
+import contextlib
+from collections import defaultdict
+
+_ACTIVE: list[StageTimer] = []
+
+
+class StageTimer:
+    """Collects (stage, event) pairs while active; ``totals()`` gives seconds per stage."""
+
+    def __init__(self):
+        self.events: list = []
+
+    def add(self, stage: str, event) -> None:
+        self.events.append((stage, event))
+
+    def totals(self) -> dict[str, float]:
+        out: dict[str, float] = defaultdict(float)
+        for stage, ev in self.events:
+            ev.wait()
+            out[stage] += (ev.profile.end - ev.profile.start) * 1e-9
+        return dict(out)
+
+
+@contextlib.contextmanager
+def record():
+    """``with record() as t: ...`` then ``t.totals()``."""
+    t = StageTimer()
+    _ACTIVE.append(t)
+    try:
+        yield t
+    finally:
+        _ACTIVE.remove(t)
+
+
+def note(stage: str, event) -> None:
+    for t in _ACTIVE:
+        t.add(stage, event)

@@ -1,0 +1,125 @@
+"""Stage 4, blending: autograd Function over kernels/blend_fwd.cl and blend_bwd.cl."""
+
+from __future__ import annotations
+
+import os
+
+import pyopencl as cl
+import torch
+
+from gavatar_cl.binning import Binning
+from gavatar_cl.cl import get_runtime
+from gavatar_cl.cl.bridge import Transfer, f32, i32
+from gavatar_cl.settings import TILE, RasterSettings
+
+NG = 9  # per-intersection gradient: mean2d(2) conic(3) opacity(1) colour(3)
+
+
+def blend_rows(rt) -> int:
+    """Tile rows per work-item: a whole tile on CPUs (one pass over the list), one row on
+    GPUs (16 items per tile). ``GAVATAR_BLEND_ROWS`` overrides (1, 2, 4, 8 or 16)."""
+    env = os.environ.get("GAVATAR_BLEND_ROWS")
+    if env:
+        if env not in ("1", "2", "4", "8", "16"):
+            raise ValueError(f"GAVATAR_BLEND_ROWS must be 1, 2, 4, 8 or 16, got {env!r}")
+        return int(env)
+    return TILE if rt.is_cpu else 1
+
+
+REC = 16  # kernels/common.h: floats per packed splat record
+
+
+def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, recs: torch.Tensor):
+    """Enqueue pack_splats into ``recs``; returns its buffer, for kernels queued after."""
+    n = means2d.shape[0]
+    buf = tr.output(recs)
+    if n:
+        rt = tr.rt
+        k = rt.kernel("blend_fwd", "pack_splats", {"FIXED_OPACITY": int(fixed is not None)})
+        tr.launch("blend", k, (n,), None, i32(n), tr.input(means2d.detach()),
+                  tr.input(conics.detach()),
+                  rt.dummy if fixed is not None else tr.input(opacities.detach()),
+                  f32(fixed or 0.0), tr.input(colors.detach()), buf)
+    return buf
+
+
+def _common_args(tr: Transfer, recs_buf, bg, binning, s):
+    gx, _ = s.grid
+    bg = bg.detach().to(torch.float64).tolist()
+    return [i32(s.image_width), i32(s.image_height), i32(gx), recs_buf,
+            tr.input(binning.gid), tr.input(binning.ranges), f32(bg[0]), f32(bg[1]),
+            f32(bg[2])]
+
+
+class _Blend(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, colors, bg, binning: Binning,
+                settings: RasterSettings):
+        rt = get_runtime()
+        H, W = settings.image_height, settings.image_width
+        fixed = settings.fixed_opacity
+        image = torch.empty(3, H, W)
+        final_T = torch.empty(H, W)
+        n_contrib = torch.empty(H, W, dtype=torch.int32)
+        n = means2d.shape[0]
+        recs = torch.empty(n, REC)
+        rows = blend_rows(rt)
+        with Transfer(rt) as tr:
+            recs_buf = _pack(tr, means2d, conics, opacities, colors, fixed, recs)
+            tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd", {"ROWS": rows}),
+                      (TILE // rows, settings.num_tiles), (TILE // rows, 1),
+                      *_common_args(tr, recs_buf, bg, binning, settings),
+                      tr.output(image), tr.output(final_T), tr.output(n_contrib))
+        ctx.binning, ctx.settings, ctx.rows = binning, settings, rows
+        ctx.save_for_backward(recs, bg, final_T, n_contrib)
+        ctx.mark_non_differentiable(n_contrib)
+        return image, final_T, n_contrib
+
+    @staticmethod
+    def backward(ctx, g_image, g_T, _gn):
+        recs, bg, final_T, n_contrib = ctx.saved_tensors
+        need = ctx.needs_input_grad
+        b, s = ctx.binning, ctx.settings
+        n, m = recs.shape[0], b.num_intersections
+        fixed = s.fixed_opacity
+        if g_image is None:
+            g_image = torch.zeros(3, s.image_height, s.image_width)
+        if g_T is None:
+            g_T = torch.zeros(s.image_height, s.image_width)
+        g_bg = (final_T.unsqueeze(0) * g_image).sum((1, 2)) if need[4] else None
+        geom, opac, col = need[0] or need[1], need[2] and fixed is None, need[3]
+        if n == 0 or m == 0 or not (geom or opac or col):
+            z = torch.zeros
+            return (z(n, 2) if need[0] else None, z(n, 3) if need[1] else None,
+                    z(n) if opac else None, z(n, 3) if col else None, g_bg, None, None)
+        rt = get_runtime()
+        var = {"EXACT_ALPHA_GRAD": int(s.exact_alpha_grad), "GRAD_GEOM": int(geom),
+               "GRAD_OPACITY": int(opac), "GRAD_COLOR": int(col), "ROWS": ctx.rows}
+        per_gauss = torch.empty(n, NG)
+        with Transfer(rt) as tr:
+            slot_grads = rt.alloc(4 * NG * m)
+            cl.enqueue_fill_buffer(rt.queue, slot_grads, b"\0\0\0\0", 0, 4 * NG * m)
+            tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd", var),
+                      (TILE // ctx.rows, s.num_tiles), (TILE // ctx.rows, 1),
+                      *_common_args(tr, tr.input(recs), bg, b, s),
+                      tr.input(final_T), tr.input(n_contrib),
+                      tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),
+                      tr.input(b.slots), slot_grads)
+            tr.launch("backward", rt.kernel("blend_bwd", "reduce_slots", var), (n,), None,
+                      i32(n), tr.input(b.slot_offset), tr.input(b.tiles), slot_grads,
+                      tr.output(per_gauss))
+        return (per_gauss[:, 0:2] if need[0] else None, per_gauss[:, 2:5] if need[1] else None,
+                per_gauss[:, 5] if opac else None, per_gauss[:, 6:9] if col else None, g_bg,
+                None, None)
+
+
+def blend(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor | None,
+          colors: torch.Tensor, bg: torch.Tensor, binning: Binning, settings: RasterSettings):
+    """Blend the binned splats front to back.
+
+    Returns ``image[3,H,W]``, ``final_T[H,W]`` (transmittance left, 1 - alpha) and
+    ``n_contrib[H,W]``. ``image`` and ``final_T`` are differentiable in means2d, conics,
+    opacities, colors and bg.
+    ``opacities`` is ignored (and may be None) when ``settings.fixed_opacity`` is set.
+    """
+    return _Blend.apply(means2d, conics, opacities, colors, bg, binning, settings)

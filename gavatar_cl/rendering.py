@@ -1,0 +1,177 @@
+"""The rasterizer as users call it: stages strung together, on either backend.
+
+    project -> bin (+ sort) -> blend, and the same list backwards for gradients.
+
+``rasterize_gaussians`` is graphdeco's signature (used by compat.diff_gaussian_rasterization);
+``rasterization`` is gsplat's style, with cameras as world-to-camera matrices and K.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from gavatar_cl import backend as _backend
+from gavatar_cl import validate as V
+from gavatar_cl.settings import RasterSettings, check_settings
+
+
+def _stages(name: str):
+    if name == "opencl":
+        from gavatar_cl.ops.bin import bin_gaussians
+        from gavatar_cl.ops.blend import blend
+        from gavatar_cl.ops.project import project
+    else:
+        from gavatar_cl.reference.bin import bin_gaussians
+        from gavatar_cl.reference.blend import blend
+        from gavatar_cl.reference.project import project
+    return project, bin_gaussians, blend
+
+
+class _ScreenGrad(torch.autograd.Function):
+    """Identity on the projected means; their gradient also goes to ``means2D`` in NDC
+    units (pixel gradient x W/2, x H/2), as graphdeco fills ``screenspace_points.grad``."""
+
+    @staticmethod
+    def forward(ctx, means2d, screen, W: int, H: int):
+        ctx.shape, ctx.size = screen.shape, (W, H)
+        return means2d.view_as(means2d)
+
+    @staticmethod
+    def backward(ctx, g):
+        W, H = ctx.size
+        gs = g.new_zeros(ctx.shape)
+        gs[:, 0] = g[:, 0] * (0.5 * W)
+        gs[:, 1] = g[:, 1] * (0.5 * H)
+        return g, gs, None, None
+
+
+def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales, rotations,
+                        cov3D_precomp, settings: RasterSettings, backend: str | None = None):
+    """Render one image. Returns ``(color[3,H,W], radii[N] int32, extras)``.
+
+    Exactly one of ``shs`` [N,M,3] / ``colors_precomp`` [N,3], and of ``scales`` [N,3] with
+    ``rotations`` [N,4] / ``scales`` [N,1] (isotropic) / ``cov3D_precomp`` [N,6].
+    ``opacities`` [N,1] or [N] in [0, 1], or None with ``settings.fixed_opacity``.
+    ``means2D`` (optional, [N,2] or [N,3]) receives the screen-space gradient.
+    ``extras``: ``alpha[H,W]`` (1 - final transmittance), ``n_contrib``, ``means2d``,
+    ``depths``, ``num_intersections``.
+    """
+    be = _backend.resolve(backend)
+    check_settings(settings)
+    means3D = V.tensor("means3D", means3D, (None, 3), backend=be)
+    n = means3D.shape[0]
+    if (shs is None) == (colors_precomp is None):
+        raise ValueError("give exactly one of shs and colors_precomp")
+    if cov3D_precomp is not None and scales is not None:
+        raise ValueError("give either scales (+rotations) or cov3D_precomp, not both")
+    if cov3D_precomp is None and scales is None:
+        raise ValueError("give scales (+rotations) or cov3D_precomp")
+    shs = V.tensor("shs", shs, (None, None, 3), backend=be, optional=True)
+    if shs is not None and shs.shape[1] < (settings.sh_degree + 1) ** 2:
+        raise ValueError(f"shs has {shs.shape[1]} coefficients per Gaussian; sh_degree="
+                         f"{settings.sh_degree} needs {(settings.sh_degree + 1) ** 2}")
+    colors = V.tensor("colors_precomp", colors_precomp, (None, 3), backend=be, optional=True)
+    cov3d = V.tensor("cov3D_precomp", cov3D_precomp, (None, 6), backend=be, optional=True)
+    if scales is not None:
+        scales = V.tensor("scales", scales, (None, None), backend=be)
+        if scales.shape[1] not in (1, 3):
+            raise ValueError(f"scales must have shape [N, 3] or [N, 1], got {list(scales.shape)}")
+        V.nonnegative("scales", scales)
+        if scales.shape[1] == 3:
+            rotations = V.tensor("rotations", rotations, (None, 4), backend=be)
+            V.nonzero_rows("rotations", rotations)
+        else:
+            rotations = None  # isotropic: rotation does not change the covariance
+    if settings.fixed_opacity is None:
+        opacities = V.tensor("opacities", opacities, (None, None), backend=be) \
+            if opacities is not None and opacities.dim() == 2 else \
+            V.tensor("opacities", opacities, (None,), backend=be)
+        if opacities.dim() == 2 and opacities.shape[1] != 1:
+            raise ValueError(
+                f"opacities must have shape [N, 1] or [N], got {list(opacities.shape)}")
+        V.unit_interval("opacities", opacities)
+        opacities = opacities.reshape(-1)
+    else:
+        opacities = None
+    if means2D is not None:
+        if not isinstance(means2D, torch.Tensor) or means2D.dim() != 2 \
+                or means2D.shape[1] not in (2, 3):
+            raise ValueError("means2D must be a tensor of shape [N, 2] or [N, 3]")
+    V.same_rows(n, means2D=means2D, opacities=opacities, shs=shs, colors_precomp=colors,
+                scales=scales, rotations=rotations, cov3D_precomp=cov3d)
+    dt = means3D.dtype
+    for name, t in (("scales", scales), ("rotations", rotations), ("shs", shs),
+                    ("colors_precomp", colors), ("cov3D_precomp", cov3d),
+                    ("opacities", opacities)):
+        if t is not None and t.dtype != dt:
+            raise ValueError(f"{name} is {t.dtype} but means3D is {dt}; use one dtype")
+
+    project, bin_gaussians, blend = _stages(be)
+    means2d, conics, depths, radii, tiles, rgb = project(means3D, scales, rotations, cov3d,
+                                                         shs, settings)
+    if shs is None:
+        rgb = colors
+    if means2D is not None:
+        means2d = _ScreenGrad.apply(means2d, means2D, settings.image_width,
+                                    settings.image_height)
+    binning = bin_gaussians(means2d.detach(), radii, depths, tiles, settings)
+    bg = settings.bg.to(dt)
+    image, final_T, n_contrib = blend(means2d, conics, opacities, rgb, bg, binning, settings)
+    extras = {"alpha": 1.0 - final_T, "n_contrib": n_contrib, "means2d": means2d,
+              "depths": depths, "num_intersections": binning.num_intersections}
+    return image, radii, extras
+
+
+def rasterization(means: torch.Tensor, quats: torch.Tensor | None, scales: torch.Tensor,
+                  opacities: torch.Tensor | None, colors: torch.Tensor, viewmats: torch.Tensor,
+                  Ks: torch.Tensor, width: int, height: int, *, sh_degree: int | None = None,
+                  backgrounds: torch.Tensor | None = None, backend: str | None = None,
+                  **options):
+    """gsplat-style entry point: C cameras at once.
+
+    ``means[N,3]``, ``quats[N,4]`` (w,x,y,z; normalised here, as gsplat does; None for
+    isotropic ``scales[N,1]``), ``scales[N,3]``, ``opacities[N]`` (None with
+    ``fixed_opacity=``), ``colors[N,3]`` or SH ``[N,K,3]`` with ``sh_degree``,
+    ``viewmats[C,4,4]`` world-to-camera, ``Ks[C,3,3]`` (pixel centres at +0.5, as gsplat),
+    ``backgrounds[C,3]``. The rendering rules are graphdeco's (near plane 0.2, low-pass
+    0.3, 16x16 tiles). ``options`` go to RasterSettings.
+
+    Returns ``(render_colors[C,H,W,3], render_alphas[C,H,W,1], meta)``; meta holds per-camera
+    ``radii[C,N]``, ``means2d[C,N,2]`` (pixels), ``depths[C,N]``, ``num_intersections``.
+    """
+    from gavatar_cl.camera import settings_from_K
+
+    if viewmats.dim() != 3 or viewmats.shape[1:] != (4, 4):
+        raise ValueError(f"viewmats must have shape [C, 4, 4], got {list(viewmats.shape)}")
+    if Ks.dim() != 3 or Ks.shape[1:] != (3, 3) or Ks.shape[0] != viewmats.shape[0]:
+        raise ValueError(f"Ks must have shape [C, 3, 3] with C={viewmats.shape[0]}, got "
+                         f"{list(Ks.shape)}")
+    if sh_degree is None:
+        if colors.dim() != 2:
+            raise ValueError("colors of shape [N, K, 3] are SH coefficients: give sh_degree")
+        shs, rgb, deg = None, colors, 0
+    else:
+        shs, rgb, deg = colors, None, int(sh_degree)
+    if quats is not None:
+        norm = quats.norm(dim=-1, keepdim=True)
+        if bool((norm == 0).any()):
+            V.nonzero_rows("quats", quats)
+        quats = quats / norm
+    out_c, out_a, radii, m2d, depths, counts = [], [], [], [], [], []
+    for c in range(viewmats.shape[0]):
+        bg = backgrounds[c] if backgrounds is not None else torch.zeros(3)
+        s = settings_from_K(viewmats[c].detach().cpu(), Ks[c].detach().cpu(), width, height,
+                            bg=bg.detach().cpu(), sh_degree=deg, **options)
+        if backgrounds is not None and backgrounds.requires_grad:
+            s = RasterSettings(**{**s.__dict__, "bg": bg})
+        img, r, ex = rasterize_gaussians(means, None, opacities, shs, rgb, scales, quats, None,
+                                         s, backend=backend)
+        out_c.append(img.permute(1, 2, 0))
+        out_a.append(ex["alpha"][..., None])
+        radii.append(r)
+        m2d.append(ex["means2d"])
+        depths.append(ex["depths"])
+        counts.append(ex["num_intersections"])
+    meta = {"radii": torch.stack(radii), "means2d": torch.stack(m2d),
+            "depths": torch.stack(depths), "num_intersections": counts}
+    return torch.stack(out_c), torch.stack(out_a), meta

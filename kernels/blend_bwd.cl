@@ -1,0 +1,192 @@
+/* blend_bwd.cl -- stage 4 backward: the forward blend walked back to front.
+ *
+ * blend_bwd     global (TILE / ROWS, num_tiles), local (TILE / ROWS, 1), as blend_fwd. Each
+ *   pixel recovers T by division by (1 - alpha) from final_T, starting at its last
+ *   contributor (graphdeco's recursion, with the background term). Splats are taken in
+ *   batches of TILE, back to front: each work-item writes its partial gradient of each splat
+ *   of the batch to local memory, then item i sums splat i's partials over the items in a
+ *   fixed order and stores it in the splat's intersection slot. (With ROWS = TILE there is
+ *   one item: it stores its sums directly.) No atomics: identical inputs give
+ *   bitwise-identical gradients.
+ *   in : recs[n,REC], gid, ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
+ *        dL/dimage[3,H,W], dL/dfinal_T[H,W], slots[m]
+ *   out: grads[m, 9] per intersection slot: dmean2d(2) dconic(3) dopacity dcolor(3)
+ *        (zero-filled by the host; slots of splats no pixel used stay zero).
+ * reduce_slots  one work-item per Gaussian: sums its contiguous slots in order into out[n,9].
+ *
+ * Variants: ROWS, EXACT_ALPHA_GRAD (1: no gradient through the 0.99 cap, like
+ * gsplat; 0: graphdeco's, the cap is ignored in the backward), GRAD_GEOM (means2d, conics),
+ * GRAD_OPACITY, GRAD_COLOR.
+ */
+#include "common.h"
+
+#ifndef EXACT_ALPHA_GRAD
+#define EXACT_ALPHA_GRAD 0
+#endif
+#ifndef ROWS
+#define ROWS TILE
+#endif
+#define NPIX (ROWS * TILE)
+#define NITEMS (TILE / ROWS)
+#define NG 9
+
+inline void store_grad(__global float *dst, const float *s)
+{
+#if GRAD_GEOM
+    for (int q = 0; q < 5; ++q) dst[q] = s[q];
+#endif
+#if GRAD_OPACITY
+    dst[5] = s[5];
+#endif
+#if GRAD_COLOR
+    dst[6] = s[6]; dst[7] = s[7]; dst[8] = s[8];
+#endif
+}
+
+__kernel void blend_bwd(const int W, const int H, const int grid_x,
+                        __global const float *recs, __global const int *gid, __global const int *ranges, const float bg_r,
+                        const float bg_g, const float bg_b, __global const float *final_T,
+                        __global const int *n_contrib, __global const float *dimage,
+                        __global const float *dfinal_T,
+                        __global const uint *slots, __global float *grads)
+{
+#if NITEMS > 1
+    __local float part[TILE][NITEMS][NG];   /* [splat in batch][item][gradient] */
+    __local int item_last[NITEMS];
+#endif
+    const int item = get_local_id(0);
+    const int tile = get_global_id(1);
+    const int tx = tile % grid_x, ty = tile / grid_x;
+    const int py0 = ty * TILE + item * ROWS;
+    const int nrows = max(0, min(ROWS, H - py0));
+    const int x0 = tx * TILE;
+    const int ncols = min(TILE, W - x0);
+    const int start = ranges[2 * tile];
+    const int hw = H * W;
+
+    float T[NPIX], dr[NPIX], dg[NPIX], db[NPIX], acc_r[NPIX], acc_g[NPIX], acc_b[NPIX];
+    float last_a[NPIX], last_r[NPIX], last_g[NPIX], last_b[NPIX], Tfin[NPIX], bgdot[NPIX];
+    int last[NPIX];
+    int my_last = 0;
+    for (int r = 0; r < ROWS; ++r)
+        for (int c = 0; c < TILE; ++c) {
+            int p = r * TILE + c;
+            int pix = (py0 + r) * W + x0 + c;
+            int ok = r < nrows && c < ncols;
+            T[p] = ok ? final_T[pix] : 1.f;
+            Tfin[p] = T[p];
+            last[p] = ok ? n_contrib[pix] : 0;
+            dr[p] = ok ? dimage[pix] : 0.f;
+            dg[p] = ok ? dimage[hw + pix] : 0.f;
+            db[p] = ok ? dimage[2 * hw + pix] : 0.f;
+            /* final_T enters the image through T bg and is an output itself: both give
+             * dL/dalpha_j the term -final_T / (1 - alpha_j) times this */
+            bgdot[p] = bg_r * dr[p] + bg_g * dg[p] + bg_b * db[p] + (ok ? dfinal_T[pix] : 0.f);
+            acc_r[p] = 0.f; acc_g[p] = 0.f; acc_b[p] = 0.f;
+            last_a[p] = 0.f; last_r[p] = 0.f; last_g[p] = 0.f; last_b[p] = 0.f;
+            my_last = max(my_last, last[p]);
+        }
+#if NITEMS > 1
+    item_last[item] = my_last;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    int tile_last = 0;
+    for (int i = 0; i < NITEMS; ++i) tile_last = max(tile_last, item_last[i]);
+#else
+    int tile_last = my_last;
+#endif
+
+    uint live[ROWS];          /* pixels with a contributor in the current batch, per row */
+    for (int kb = tile_last; kb > 0; kb -= TILE) {
+        int kn = min(TILE, kb);
+        for (int r = 0; r < ROWS; ++r) {
+            uint bits = 0u;
+            for (int c = 0; c < TILE; ++c)
+                bits |= (last[r * TILE + c] > kb - kn) ? (1u << c) : 0u;
+            live[r] = bits;
+        }
+        for (int b = 0; b < kn; ++b) {
+            int k = kb - 1 - b;                 /* position in the tile's list */
+            float gsum[NG];
+            for (int q = 0; q < NG; ++q) gsum[q] = 0.f;
+            __global const float *rec = recs + (size_t)gid[start + k] * REC;
+            int r0, r1;
+            if (k < my_last && splat_rows(rec, py0, nrows, &r0, &r1)) {
+                uint cols = splat_cols(rec, x0, ncols);
+                float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
+                float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
+                float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+                for (int r = r0; r <= r1; ++r) {
+                    if (!(cols & live[r])) continue;
+                    float dy = my - (float)(py0 + r);
+                    uint todo = splat_row_cols(rec, dy, x0, ncols) & live[r];
+                    while (todo) {
+                        int c = top_bit(todo);
+                        todo &= ~(1u << c);
+                        int p = r * TILE + c;
+                        if (k >= last[p]) continue;
+                        float dx = mx - (float)(x0 + c);
+                        float G;
+                        float alpha = splat_alpha(con, o, dx, dy, &G);
+                        if (alpha == 0.0f) continue;
+                        T[p] = T[p] / (1.f - alpha);
+                        float wgt = alpha * T[p];
+                        gsum[6] += wgt * dr[p];
+                        gsum[7] += wgt * dg[p];
+                        gsum[8] += wgt * db[p];
+                        acc_r[p] = last_a[p] * last_r[p] + (1.f - last_a[p]) * acc_r[p];
+                        acc_g[p] = last_a[p] * last_g[p] + (1.f - last_a[p]) * acc_g[p];
+                        acc_b[p] = last_a[p] * last_b[p] + (1.f - last_a[p]) * acc_b[p];
+                        last_r[p] = col.x; last_g[p] = col.y; last_b[p] = col.z;
+                        float dL_da = (col.x - acc_r[p]) * dr[p] + (col.y - acc_g[p]) * dg[p]
+                                    + (col.z - acc_b[p]) * db[p];
+                        dL_da *= T[p];
+                        last_a[p] = alpha;
+                        dL_da += (-Tfin[p] / (1.f - alpha)) * bgdot[p];
+#if EXACT_ALPHA_GRAD
+                        if (o * G > ALPHA_MAX) continue;   /* capped: alpha does not move */
+#endif
+                        gsum[5] += G * dL_da;
+                        float dL_dG = o * dL_da;
+                        float gdx = G * dx, gdy = G * dy;
+                        gsum[0] += dL_dG * (-gdx * con.x - gdy * con.y);
+                        gsum[1] += dL_dG * (-gdy * con.z - gdx * con.y);
+                        gsum[2] += -0.5f * gdx * dx * dL_dG;
+                        gsum[3] += -gdx * dy * dL_dG;
+                        gsum[4] += -0.5f * gdy * dy * dL_dG;
+                    }
+                }
+            }
+#if NITEMS > 1
+            for (int q = 0; q < NG; ++q) part[b][item][q] = gsum[q];
+#else
+            if (k < my_last) store_grad(grads + (size_t)slots[start + k] * NG, gsum);
+#endif
+        }
+#if NITEMS > 1
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (int b = item; b < kn; b += NITEMS) {
+            float s[NG];
+            for (int q = 0; q < NG; ++q) s[q] = 0.f;
+            for (int i = 0; i < NITEMS; ++i)
+                for (int q = 0; q < NG; ++q) s[q] += part[b][i][q];
+            store_grad(grads + (size_t)slots[start + kb - 1 - b] * NG, s);
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+#endif
+    }
+}
+
+__kernel void reduce_slots(const int n, __global const int *slot_offset,
+                           __global const int *tiles, __global const float *grads,
+                           __global float *out)
+{
+    int g = get_global_id(0);
+    if (g >= n) return;
+    float s[NG];
+    for (int q = 0; q < NG; ++q) s[q] = 0.f;
+    int cnt = tiles[g];
+    __global const float *src = grads + (size_t)(cnt > 0 ? slot_offset[g] : 0) * NG;
+    for (int k = 0; k < cnt; ++k)
+        for (int q = 0; q < NG; ++q) s[q] += src[k * NG + q];
+    for (int q = 0; q < NG; ++q) out[g * NG + q] = s[q];
+}

@@ -1,0 +1,117 @@
+/* blend_fwd.cl -- stage 4: front-to-back alpha blending of each tile's depth-sorted splats.
+ *
+ * pack_splats   one work-item per Gaussian: recs[n,REC] (common.h), each splat's mean, conic,
+ *   opacity, colour and reach (the rows and the bound inside which it can reach alpha >=
+ *   1/255) in one record. Shared with blend_bwd.
+ * blend_fwd     global (TILE / ROWS, num_tiles), local (TILE / ROWS, 1): one work-group per
+ *   tile, each work-item owns ROWS consecutive rows of it (ROWS = TILE on CPUs: one item
+ *   per tile walks the list once; ROWS = 1 on GPUs: sixteen items). No barriers. An item
+ *   walks its tile's list in depth order and visits, per splat, only the rows and columns
+ *   the splat can reach: splat order instead of pixel order, so the work follows the
+ *   pixels each splat covers. The per-pixel rules are graphdeco's exactly (common.h:
+ *   splat_alpha, the T_MIN stop without blending).
+ *   in : recs[n,REC] (from pack_splats: means2d, conics, opacities -- or the FIXED_OPACITY
+ *        scalar -- and colors), gid[m] (Gaussian of each sorted intersection),
+ *        ranges[num_tiles,2], bg
+ *   out: image[3,H,W] (C + T bg), final_T[H,W], n_contrib[H,W] (1 + the position in the
+ *        tile's list of the last splat blended; 0 if none) -- the backward's starting points.
+ */
+#include "common.h"
+
+#ifndef FIXED_OPACITY
+#define FIXED_OPACITY 0
+#endif
+#ifndef ROWS
+#define ROWS TILE
+#endif
+#define NPIX (ROWS * TILE)
+
+__kernel void pack_splats(const int n, __global const float *means2d,
+                          __global const float *conics, __global const float *opacities,
+                          const float opac, __global const float *colors, __global float *recs)
+{
+    int g = get_global_id(0);
+    if (g >= n) return;
+#if FIXED_OPACITY
+    float o = opac;
+#else
+    float o = opacities[g];
+#endif
+    float rec[REC];
+    float2 m = vload2(g, means2d);
+    float3 con = vload3(g, conics), col = vload3(g, colors);
+    rec[R_MX] = m.x; rec[R_MY] = m.y;
+    rec[R_A] = con.x; rec[R_B] = con.y; rec[R_C] = con.z; rec[R_O] = o;
+    rec[R_COL] = col.x; rec[R_COL + 1] = col.y; rec[R_COL + 2] = col.z;
+    splat_reach(con, o, m.x, m.y, rec);
+    for (int q = 0; q < REC; ++q) recs[(size_t)g * REC + q] = rec[q];
+}
+
+__kernel void blend_fwd(const int W, const int H, const int grid_x,
+                        __global const float *recs, __global const int *gid,
+                        __global const int *ranges, const float bg_r, const float bg_g,
+                        const float bg_b, __global float *image, __global float *final_T,
+                        __global int *n_contrib)
+{
+    const int item = get_global_id(0);
+    const int tile = get_global_id(1);
+    const int tx = tile % grid_x, ty = tile / grid_x;
+    const int py0 = ty * TILE + item * ROWS;
+    const int nrows = min(ROWS, H - py0);
+    if (nrows <= 0) return;
+    const int x0 = tx * TILE;
+    const int ncols = min(TILE, W - x0);
+    const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
+
+    float T[NPIX], Cr[NPIX], Cg[NPIX], Cb[NPIX];
+    int last[NPIX];
+    uint live[ROWS];                             /* pixels not yet stopped, per row */
+    const uint row_full = col_bits(0, ncols - 1);
+    int rows_left = nrows;
+    for (int p = 0; p < NPIX; ++p) { T[p] = 1.f; Cr[p] = 0.f; Cg[p] = 0.f; Cb[p] = 0.f; last[p] = 0; }
+    for (int r = 0; r < ROWS; ++r) live[r] = r < nrows ? row_full : 0u;
+
+    for (int j = start; j < end && rows_left > 0; ++j) {
+        __global const float *rec = recs + (size_t)gid[j] * REC;
+        int r0, r1;
+        if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
+        uint cols = splat_cols(rec, x0, ncols);
+        float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
+        float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
+        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        for (int r = r0; r <= r1; ++r) {
+            if (!(cols & live[r])) continue;      /* cheap reject before the exact span */
+            float dy = my - (float)(py0 + r);
+            uint todo = splat_row_cols(rec, dy, x0, ncols) & live[r];
+            while (todo) {
+                int c = top_bit(todo);
+                todo &= ~(1u << c);
+                float G;
+                float alpha = splat_alpha(con, o, mx - (float)(x0 + c), dy, &G);
+                if (alpha == 0.0f) continue;
+                int p = r * TILE + c;
+                float test_T = T[p] * (1.f - alpha);
+                if (test_T < T_MIN) {
+                    live[r] &= ~(1u << c);
+                    if (!live[r]) --rows_left;
+                    continue;
+                }
+                float w = alpha * T[p];
+                Cr[p] += col.x * w; Cg[p] += col.y * w; Cb[p] += col.z * w;
+                T[p] = test_T;
+                last[p] = j - start + 1;
+            }
+        }
+    }
+    const int hw = H * W;
+    for (int r = 0; r < nrows; ++r)
+        for (int c = 0; c < ncols; ++c) {
+            int p = r * TILE + c;
+            int pix = (py0 + r) * W + x0 + c;
+            image[pix] = Cr[p] + T[p] * bg_r;
+            image[hw + pix] = Cg[p] + T[p] * bg_g;
+            image[2 * hw + pix] = Cb[p] + T[p] * bg_b;
+            final_T[pix] = T[p];
+            n_contrib[pix] = last[p];
+        }
+}

@@ -1,0 +1,157 @@
+/* common.h -- constants and math shared by every stage (graphdeco's config.h + auxiliary.h).
+ *
+ * Every magic number of the rasterizer lives here, with the reason it has that value. The
+ * Python side reads the same numbers from gavatar_cl/constants.py; keep the two in step.
+ */
+#ifndef GAVATAR_COMMON_H
+#define GAVATAR_COMMON_H
+
+/* Tiles are 16x16 pixels, as in graphdeco: the tile grid and the key layout depend on it. */
+#define TILE 16
+/* Gaussians with view-space z at or below this are culled (graphdeco's near plane). */
+#define NEAR_Z 0.2f
+/* Added to w before the perspective divide, so w == 0 cannot divide by zero. */
+#define W_EPS 1e-7f
+/* x/z and y/z are clamped to +-1.3 tan(fov) before the EWA Jacobian (graphdeco's guard
+ * against huge covariances of Gaussians far outside the frustum). */
+#define FRUSTUM_CLAMP 1.3f
+/* Low-pass filter added to the 2D covariance diagonal: every splat covers ~1 pixel. */
+#define LOWPASS 0.3f
+/* Radius = ceil(3 sigma of the larger eigenvalue), eigenvalue at least 0.1. */
+#define SIGMA_EXTENT 3.0f
+#define MIN_LAMBDA 0.1f
+/* Alphas below 1/255 are skipped; alphas are capped at 0.99 so 1 - alpha >= 0.01. */
+#define ALPHA_MIN (1.0f / 255.0f)
+#define ALPHA_MAX 0.99f
+/* A pixel stops when its transmittance would fall below this (without blending). */
+#define T_MIN 1e-4f
+/* SH constants of degrees 0..3 (real spherical harmonics, graphdeco's ordering). */
+#define SH_C0 0.28209479177387814f
+#define SH_C1 0.4886025119029199f
+
+/* The forward and backward blends must make the same skip/stop decisions bit for bit, so
+ * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
+#pragma OPENCL FP_CONTRACT OFF
+
+/* graphdeco's ndc2Pix: pixel (x, y) has its centre at integer (x, y). */
+inline float ndc2pix(float v, int size) { return ((v + 1.0f) * (float)size - 1.0f) * 0.5f; }
+
+/* Tile rectangle [min, max) touched by a splat at pixel p with radius r, clamped to the grid.
+ * Clamping happens in float, before the conversion, so huge or far-off splats cannot overflow
+ * the int conversion (undefined behaviour in C). Truncation toward zero as graphdeco. */
+inline void tile_rect(float2 p, float r, int grid_x, int grid_y, int2 *rmin, int2 *rmax)
+{
+    float gx = (float)grid_x, gy = (float)grid_y;
+    (*rmin).x = (int)clamp((p.x - r) / (float)TILE, 0.0f, gx);
+    (*rmin).y = (int)clamp((p.y - r) / (float)TILE, 0.0f, gy);
+    (*rmax).x = (int)clamp((p.x + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gx);
+    (*rmax).y = (int)clamp((p.y + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gy);
+}
+
+/* The exponent of a splat at offset d = mean - pixel: -0.5 (a dx^2 + c dy^2) - b dx dy. */
+inline float splat_power(float3 con, float dx, float dy)
+{
+    return -0.5f * (con.x * dx * dx + con.z * dy * dy) - con.y * dx * dy;
+}
+
+/* A splat as the blend reads it: one 16-float record per Gaussian (blend_fwd.cl:
+ * pack_splats), so a tile's walk touches one cache line per splat. */
+#define REC 16
+#define R_MX 0
+#define R_MY 1
+#define R_A 2      /* conic a, b, c */
+#define R_B 3
+#define R_C 4
+#define R_O 5      /* opacity */
+#define R_COL 6    /* r, g, b */
+#define R_T 9      /* bound t on q = a dx^2 + 2 b dx dy + c dy^2; < 0: reaches no pixel */
+#define R_YLO 10   /* first and last pixel row the splat can reach */
+#define R_YHI 11
+#define R_INVA 12  /* 1 / a, or 0 for a conic that is not positive definite */
+#define R_DET 13   /* a c - b^2 */
+#define R_XLO 14   /* first and last pixel column the splat can reach */
+#define R_XHI 15
+
+/* The reach of a splat: inside q <= t, opacity * exp(-q/2) may reach ALPHA_MIN. These are
+ * pure filters -- the exact per-pixel tests decide -- so t is widened by 1% + 0.01 and rows
+ * and columns by one each side, to stay a superset despite rounding. A conic that is not
+ * positive definite gets every pixel of its tiles. */
+inline void splat_reach(float3 con, float opacity, float mx, float my, float *rec)
+{
+    rec[R_T] = -1.0f; rec[R_YLO] = 1.0f; rec[R_YHI] = 0.0f; rec[R_INVA] = 0.0f;
+    rec[R_XLO] = 1.0f; rec[R_XHI] = 0.0f;
+    rec[R_DET] = con.x * con.z - con.y * con.y;
+    if (!(opacity >= ALPHA_MIN)) return;
+    float t = 2.0f * log(255.0f * opacity) * 1.01f + 0.01f;
+    float det = rec[R_DET];
+    rec[R_T] = t;
+    rec[R_YLO] = -INFINITY; rec[R_YHI] = INFINITY;
+    rec[R_XLO] = -INFINITY; rec[R_XHI] = INFINITY;
+    if (!(con.x > 0.0f) || !(det > 0.0f)) return;
+    /* the ellipse q <= t spans |dy| <= sqrt(a t / det) and |dx| <= sqrt(c t / det) */
+    float hy = sqrt(con.x * t / det), hx = sqrt(con.z * t / det);
+    float ylo = floor(my - hy) - 1.0f, yhi = ceil(my + hy) + 1.0f;
+    float xlo = floor(mx - hx) - 1.0f, xhi = ceil(mx + hx) + 1.0f;
+    if (isnan(ylo) || isnan(yhi) || isnan(xlo) || isnan(xhi) || !isfinite(1.0f / con.x))
+        return;
+    rec[R_YLO] = ylo; rec[R_YHI] = yhi; rec[R_XLO] = xlo; rec[R_XHI] = xhi;
+    rec[R_INVA] = 1.0f / con.x;
+}
+
+/* Bits of the columns [lo, hi] (0 <= lo, hi < 32); 0 when lo > hi. */
+inline uint col_bits(int lo, int hi)
+{
+    return lo > hi ? 0u : (uint)((2ul << hi) - (1ul << lo));
+}
+
+/* Columns (bits, relative to x0, within [0, ncols)) the splat's reach spans on any row. */
+inline uint splat_cols(__global const float *rec, int x0, int ncols)
+{
+    float a = clamp(rec[R_XLO] - (float)x0, -1.0f, (float)ncols);
+    float b = clamp(rec[R_XHI] - (float)x0, -1.0f, (float)ncols);
+    return col_bits(max((int)a, 0), min((int)b, ncols - 1));
+}
+
+/* Columns (bits, as splat_cols) of the row at offset dy = my - row that the splat may reach.
+ * For fixed dy, a dx^2 + 2 b dy dx + c dy^2 <= t  <=>  |dx + b dy / a| <= sqrt(a t - det
+ * dy^2) / a, and the pixel column is mx - dx. */
+inline uint splat_row_cols(__global const float *rec, float dy, int x0, int ncols)
+{
+    float inva = rec[R_INVA];
+    if (inva == 0.0f) return col_bits(0, ncols - 1);
+    float disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
+    if (disc < 0.0f) return 0u;
+    float hw = sqrt(disc) * inva;
+    float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
+    float fl = floor(cx - hw) - 1.0f, fh = ceil(cx + hw) + 1.0f;
+    if (isnan(fl) || isnan(fh)) return col_bits(0, ncols - 1);
+    return col_bits(max((int)clamp(fl, -1.0f, (float)ncols), 0),
+                    min((int)clamp(fh, -1.0f, (float)ncols), ncols - 1));
+}
+
+/* Rows [*r0, *r1] of the rows [py0, py0 + nrows) that a splat's reach covers. */
+inline int splat_rows(__global const float *rec, int py0, int nrows, int *r0, int *r1)
+{
+    if (rec[R_T] < 0.0f) return 0;
+    float a = clamp(rec[R_YLO] - (float)py0, -1.0f, (float)nrows);
+    float b = clamp(rec[R_YHI] - (float)py0, -1.0f, (float)nrows);
+    *r0 = max((int)a, 0);
+    *r1 = min((int)b, nrows - 1);
+    return *r0 <= *r1;
+}
+
+/* Index of the highest set bit of a non-zero mask (OpenCL 1.2 has clz, not ctz). */
+inline int top_bit(uint bits) { return 31 - (int)clz(bits); }
+
+/* One splat's alpha at a pixel, graphdeco's rule. Returns 0 when the pair is skipped
+ * (power > 0 or alpha < 1/255); *g receives exp(power). */
+inline float splat_alpha(float3 con, float opacity, float dx, float dy, float *g)
+{
+    float power = splat_power(con, dx, dy);
+    if (power > 0.0f) return 0.0f;
+    *g = exp(power);
+    float alpha = min(ALPHA_MAX, opacity * *g);
+    return alpha < ALPHA_MIN ? 0.0f : alpha;
+}
+
+#endif

@@ -1,0 +1,438 @@
+/* project.cl -- stage 1: per-Gaussian projection (EWA splatting), forward and backward.
+ *
+ * project_fwd   one work-item per Gaussian, global size >= n (1D, any local size).
+ *   in : means[n,3], scales[n,3] (COV_MODE 0) or [n,1] (COV_MODE 1), quats[n,4] (w,x,y,z;
+ *        COV_MODE 0, not normalised here), cov3d[n,6] (COV_MODE 2: xx xy xz yy yz zz),
+ *        shs[n,SH_STRIDE,3] (SH_DEGREE >= 0) or rgb[n,3] (SH_DEGREE < 0, copied through by
+ *        the host), viewm[16], projm[16] (row-vector matrices: p' = [p,1] @ M), campos[3].
+ *   out: means2d[n,2] (pixels), conics[n,3] (a,b,c of the inverse 2D covariance), depths[n],
+ *        radii[n] (0 = culled), tiles[n] (tiles touched, 0 = culled), rgb[n,3] (SH only).
+ * project_bwd   one work-item per Gaussian; recomputes the forward, then chains
+ *   in : dL/dmeans2d[n,2], dL/dconics[n,3], dL/drgb[n,3] and the forward inputs
+ *   out: dL/dmeans[n,3] (GRAD_MEANS), dL/dscales, dL/dquats or dL/dcov3d (GRAD_COV),
+ *        dL/dshs[n,SH_STRIDE,3] (GRAD_SH). Culled Gaussians get zeros. True partial
+ *        derivatives throughout (the conic's b enters the exponent once, as -b dx dy).
+ *
+ * Variants (-D): COV_MODE (0 anisotropic, 1 isotropic, 2 precomputed), SH_DEGREE (-1 RGB,
+ * 0..3), SH_STRIDE, GRAD_MEANS, GRAD_COV, GRAD_SH.
+ */
+#include "common.h"
+
+#ifndef COV_MODE
+#define COV_MODE 0
+#endif
+#ifndef SH_DEGREE
+#define SH_DEGREE -1
+#endif
+#ifndef SH_STRIDE
+#define SH_STRIDE 1
+#endif
+
+#define C2_0 1.0925484305920792f
+#define C2_1 -1.0925484305920792f
+#define C2_2 0.31539156525252005f
+#define C2_3 -1.0925484305920792f
+#define C2_4 0.5462742152960396f
+#define C3_0 -0.5900435899266435f
+#define C3_1 2.890611442640554f
+#define C3_2 -0.4570457994644658f
+#define C3_3 0.3731763325901154f
+#define C3_4 -0.4570457994644658f
+#define C3_5 1.445305721320277f
+#define C3_6 -0.5900435899266435f
+
+typedef struct { float m[6]; } sym3;   /* xx xy xz yy yz zz */
+
+inline float s3(const sym3 *s, int i, int j)
+{
+    const int idx[9] = {0, 1, 2, 1, 3, 4, 2, 4, 5};
+    return s->m[idx[i * 3 + j]];
+}
+
+/* Standard rotation matrix of an unnormalised quaternion (w, x, y, z), row-major. */
+inline void quat_to_rot(float4 q, float R[9])
+{
+    float r = q.x, x = q.y, y = q.z, z = q.w;
+    R[0] = 1.f - 2.f * (y * y + z * z); R[1] = 2.f * (x * y - r * z); R[2] = 2.f * (x * z + r * y);
+    R[3] = 2.f * (x * y + r * z); R[4] = 1.f - 2.f * (x * x + z * z); R[5] = 2.f * (y * z - r * x);
+    R[6] = 2.f * (x * z - r * y); R[7] = 2.f * (y * z + r * x); R[8] = 1.f - 2.f * (x * x + y * y);
+}
+
+inline sym3 cov3d_of(int i, __global const float *scales, __global const float *quats,
+                     __global const float *cov3d, float mod, float R[9], float3 *s_out)
+{
+    sym3 S;
+#if COV_MODE == 2
+    for (int k = 0; k < 6; ++k) S.m[k] = cov3d[i * 6 + k];
+#elif COV_MODE == 1
+    float s = scales[i] * mod;
+    *s_out = (float3)(s, s, s);
+    float v = s * s;
+    S.m[0] = v; S.m[1] = 0.f; S.m[2] = 0.f; S.m[3] = v; S.m[4] = 0.f; S.m[5] = v;
+#else
+    float3 s = vload3(i, scales) * mod;
+    *s_out = s;
+    quat_to_rot(vload4(i, quats), R);
+    /* Sigma = R diag(s^2) R^T */
+    float M[9];
+    for (int r = 0; r < 3; ++r) {
+        M[r * 3 + 0] = R[r * 3 + 0] * s.x;
+        M[r * 3 + 1] = R[r * 3 + 1] * s.y;
+        M[r * 3 + 2] = R[r * 3 + 2] * s.z;
+    }
+    int k = 0;
+    for (int a = 0; a < 3; ++a)
+        for (int b = a; b < 3; ++b, ++k)
+            S.m[k] = M[a * 3 + 0] * M[b * 3 + 0] + M[a * 3 + 1] * M[b * 3 + 1] + M[a * 3 + 2] * M[b * 3 + 2];
+#endif
+    return S;
+}
+
+/* Everything the forward computes for one Gaussian, kept for the backward's chain rule. */
+typedef struct {
+    float3 pv;          /* view-space mean */
+    float4 ph;          /* homogeneous clip-space mean */
+    float tx, ty;       /* clamped view x, y for the Jacobian */
+    int xin, yin;       /* 1 where x/z, y/z were inside the clamp */
+    float T[6];         /* T = J Rcam, 2x3 row-major */
+    float a, b, c;      /* 2D covariance with the low-pass */
+} proj_state;
+
+inline float3 view_point(float3 p, __global const float *V)
+{
+    return (float3)(p.x * V[0] + p.y * V[4] + p.z * V[8] + V[12],
+                    p.x * V[1] + p.y * V[5] + p.z * V[9] + V[13],
+                    p.x * V[2] + p.y * V[6] + p.z * V[10] + V[14]);
+}
+
+inline void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, float fx, float fy,
+                     float tanfovx, float tanfovy)
+{
+    float tz = st->pv.z;
+    float limx = FRUSTUM_CLAMP * tanfovx, limy = FRUSTUM_CLAMP * tanfovy;
+    float txtz = st->pv.x / tz, tytz = st->pv.y / tz;
+    st->xin = (txtz >= -limx && txtz <= limx);
+    st->yin = (tytz >= -limy && tytz <= limy);
+    st->tx = min(limx, max(-limx, txtz)) * tz;
+    st->ty = min(limy, max(-limy, tytz)) * tz;
+    float j00 = fx / tz, j02 = -(fx * st->tx) / (tz * tz);
+    float j11 = fy / tz, j12 = -(fy * st->ty) / (tz * tz);
+    /* Rcam = V3^T: Rcam[r][c] = V[4c + r] */
+    for (int c = 0; c < 3; ++c) {
+        st->T[c] = j00 * V[4 * c + 0] + j02 * V[4 * c + 2];
+        st->T[3 + c] = j11 * V[4 * c + 1] + j12 * V[4 * c + 2];
+    }
+    float u[3], w[3];
+    for (int r = 0; r < 3; ++r) {
+        u[r] = s3(S, r, 0) * st->T[0] + s3(S, r, 1) * st->T[1] + s3(S, r, 2) * st->T[2];
+        w[r] = s3(S, r, 0) * st->T[3] + s3(S, r, 1) * st->T[4] + s3(S, r, 2) * st->T[5];
+    }
+    st->a = st->T[0] * u[0] + st->T[1] * u[1] + st->T[2] * u[2] + LOWPASS;
+    st->b = st->T[0] * w[0] + st->T[1] * w[1] + st->T[2] * w[2];
+    st->c = st->T[3] * w[0] + st->T[4] * w[1] + st->T[5] * w[2] + LOWPASS;
+}
+
+#if SH_DEGREE >= 0
+/* Colour from SH on the viewing direction; *clamp_mask gets bit k when channel k was < 0. */
+inline float3 sh_color(int i, float3 p, float3 cam, __global const float *shs, int *clamp_mask)
+{
+    __global const float *sh = shs + (size_t)i * SH_STRIDE * 3;
+    float3 d = p - cam;
+    d = d / sqrt(d.x * d.x + d.y * d.y + d.z * d.z);
+    float x = d.x, y = d.y, z = d.z;
+    float3 res = SH_C0 * vload3(0, sh);
+#if SH_DEGREE > 0
+    res += -SH_C1 * y * vload3(1, sh) + SH_C1 * z * vload3(2, sh) - SH_C1 * x * vload3(3, sh);
+#endif
+#if SH_DEGREE > 1
+    float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+    res += C2_0 * xy * vload3(4, sh) + C2_1 * yz * vload3(5, sh)
+         + C2_2 * (2.f * zz - xx - yy) * vload3(6, sh) + C2_3 * xz * vload3(7, sh)
+         + C2_4 * (xx - yy) * vload3(8, sh);
+#endif
+#if SH_DEGREE > 2
+    res += C3_0 * y * (3.f * xx - yy) * vload3(9, sh) + C3_1 * xy * z * vload3(10, sh)
+         + C3_2 * y * (4.f * zz - xx - yy) * vload3(11, sh)
+         + C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * vload3(12, sh)
+         + C3_4 * x * (4.f * zz - xx - yy) * vload3(13, sh) + C3_5 * z * (xx - yy) * vload3(14, sh)
+         + C3_6 * x * (xx - 3.f * yy) * vload3(15, sh);
+#endif
+    res += 0.5f;
+    *clamp_mask = (res.x < 0.f ? 1 : 0) | (res.y < 0.f ? 2 : 0) | (res.z < 0.f ? 4 : 0);
+    return max(res, 0.0f);
+}
+#endif
+
+__kernel void project_fwd(
+    const int n, __global const float *means, __global const float *scales,
+    __global const float *quats, __global const float *cov3d, __global const float *shs,
+    __global const float *V, __global const float *P, const float camx, const float camy,
+    const float camz, const int W, const int H, const float tanfovx, const float tanfovy,
+    const float fx, const float fy, const float mod, const int grid_x, const int grid_y,
+    __global float *means2d, __global float *conics, __global float *depths,
+    __global int *radii, __global int *tiles, __global float *rgb)
+{
+    int i = get_global_id(0);
+    if (i >= n) return;
+    radii[i] = 0;
+    tiles[i] = 0;
+    vstore2((float2)(0.f), i, means2d);
+    vstore3((float3)(0.f), i, conics);
+    depths[i] = 0.f;
+#if SH_DEGREE >= 0
+    vstore3((float3)(0.f), i, rgb);
+#endif
+
+    proj_state st;
+    float3 p = vload3(i, means);
+    st.pv = view_point(p, V);
+    if (!(st.pv.z > NEAR_Z)) return;           /* also rejects NaN */
+
+    float R[9];
+    float3 s;
+    sym3 S = cov3d_of(i, scales, quats, cov3d, mod, R, &s);
+    cov2d_of(&st, &S, V, fx, fy, tanfovx, tanfovy);
+    float det = st.a * st.c - st.b * st.b;
+    if (det == 0.0f) return;
+    float det_inv = 1.f / det;
+    float3 con = (float3)(st.c * det_inv, -st.b * det_inv, st.a * det_inv);
+
+    float4 ph = (float4)(p.x * P[0] + p.y * P[4] + p.z * P[8] + P[12],
+                         p.x * P[1] + p.y * P[5] + p.z * P[9] + P[13],
+                         p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
+                         p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
+    float pw = 1.f / (ph.w + W_EPS);
+    float2 pix = (float2)(ndc2pix(ph.x * pw, W), ndc2pix(ph.y * pw, H));
+
+    float mid = 0.5f * (st.a + st.c);
+    float disc = sqrt(max(MIN_LAMBDA, mid * mid - det));
+    float radius = ceil(SIGMA_EXTENT * sqrt(max(mid + disc, mid - disc)));
+    if (!isfinite(radius) || !isfinite(pix.x) || !isfinite(pix.y) || !isfinite(con.x)
+        || !isfinite(con.y) || !isfinite(con.z)) return;
+    radius = min(radius, 1073741824.0f);        /* int range; the rect is clamped anyway */
+    int2 rmin, rmax;
+    tile_rect(pix, radius, grid_x, grid_y, &rmin, &rmax);
+    int area = (rmax.x - rmin.x) * (rmax.y - rmin.y);
+    if (area == 0) return;
+
+#if SH_DEGREE >= 0
+    int cm;
+    vstore3(sh_color(i, p, (float3)(camx, camy, camz), shs, &cm), i, rgb);
+#endif
+    vstore2(pix, i, means2d);
+    vstore3(con, i, conics);
+    depths[i] = st.pv.z;
+    radii[i] = (int)radius;
+    tiles[i] = area;
+}
+
+__kernel void project_bwd(
+    const int n, __global const float *means, __global const float *scales,
+    __global const float *quats, __global const float *cov3d, __global const float *shs,
+    __global const float *V, __global const float *P, const float camx, const float camy,
+    const float camz, const int W, const int H, const float tanfovx, const float tanfovy,
+    const float fx, const float fy, const float mod, __global const int *radii,
+    __global const float *dmean2d, __global const float *dconic, __global const float *drgb,
+    __global float *dmeans, __global float *dscales, __global float *dquats,
+    __global float *dcov3d, __global float *dshs)
+{
+    int i = get_global_id(0);
+    if (i >= n) return;
+    float3 dp = (float3)(0.f);
+#if GRAD_MEANS
+    vstore3(dp, i, dmeans);
+#endif
+#if GRAD_COV
+#if COV_MODE == 2
+    for (int k = 0; k < 6; ++k) dcov3d[i * 6 + k] = 0.f;
+#elif COV_MODE == 1
+    dscales[i] = 0.f;
+#else
+    vstore3((float3)(0.f), i, dscales);
+    vstore4((float4)(0.f), i, dquats);
+#endif
+#endif
+    if (radii[i] == 0) return;
+
+    float3 p = vload3(i, means);
+    proj_state st;
+    st.pv = view_point(p, V);
+    float R[9];
+    float3 s = (float3)(0.f);
+    sym3 S = cov3d_of(i, scales, quats, cov3d, mod, R, &s);
+    cov2d_of(&st, &S, V, fx, fy, tanfovx, tanfovy);
+    float det = st.a * st.c - st.b * st.b;
+    float det_inv = 1.f / det;
+    float A = st.c * det_inv, B = -st.b * det_inv, C = st.a * det_inv;
+
+    /* conic = inverse(cov2d): dL/dcov = -inv G inv, G the symmetric gradient whose
+     * off-diagonal entries carry half of dL/dB each (B sits at both places). */
+    float3 gcon = vload3(i, dconic);
+    float gA = gcon.x, gB = 0.5f * gcon.y, gC = gcon.z;
+    float m00 = A * gA + B * gB, m01 = A * gB + B * gC;
+    float m10 = B * gA + C * gB, m11 = B * gB + C * gC;
+    float ga = -(m00 * A + m01 * B);
+    float gb = -(m00 * B + m01 * C);             /* half the true dL/db: per matrix entry */
+    float gc = -(m10 * B + m11 * C);
+
+    /* cov2d = T Sigma T^T: dL/dSigma = T^T Gc T, dL/dT = 2 Gc T Sigma (Gc = [[ga gb][gb gc]]) */
+    float *T = st.T;
+    float g0[3], g1[3];                           /* rows of Gc T */
+    for (int c = 0; c < 3; ++c) {
+        g0[c] = ga * T[c] + gb * T[3 + c];
+        g1[c] = gb * T[c] + gc * T[3 + c];
+    }
+    float dT[6];
+    for (int c = 0; c < 3; ++c) {
+        dT[c] = 2.f * (g0[0] * s3(&S, 0, c) + g0[1] * s3(&S, 1, c) + g0[2] * s3(&S, 2, c));
+        dT[3 + c] = 2.f * (g1[0] * s3(&S, 0, c) + g1[1] * s3(&S, 1, c) + g1[2] * s3(&S, 2, c));
+    }
+    float tz = st.pv.z, tz2 = 1.f / (tz * tz), tz3 = tz2 / tz;
+    float dj00 = 0.f, dj02 = 0.f, dj11 = 0.f, dj12 = 0.f;
+    for (int c = 0; c < 3; ++c) {
+        dj00 += dT[c] * V[4 * c + 0];
+        dj02 += dT[c] * V[4 * c + 2];
+        dj11 += dT[3 + c] * V[4 * c + 1];
+        dj12 += dT[3 + c] * V[4 * c + 2];
+    }
+    /* The clamped coordinate passes no gradient (graphdeco's rule). */
+    float dtx = st.xin ? -fx * tz2 * dj02 : 0.f;
+    float dty = st.yin ? -fy * tz2 * dj12 : 0.f;
+    float dtz = -fx * tz2 * dj00 - fy * tz2 * dj11 + 2.f * fx * st.tx * tz3 * dj02
+              + 2.f * fy * st.ty * tz3 * dj12;
+    /* p_view = Rcam p + t, Rcam[r][k] = V[4k + r] */
+    dp.x += V[0] * dtx + V[1] * dty + V[2] * dtz;
+    dp.y += V[4] * dtx + V[5] * dty + V[6] * dtz;
+    dp.z += V[8] * dtx + V[9] * dty + V[10] * dtz;
+
+    /* means2d = ndc2pix(ph.xy / (ph.w + eps)) */
+    float4 ph = (float4)(p.x * P[0] + p.y * P[4] + p.z * P[8] + P[12],
+                         p.x * P[1] + p.y * P[5] + p.z * P[9] + P[13],
+                         p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
+                         p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
+    float pw = 1.f / (ph.w + W_EPS);
+    float2 gpix = vload2(i, dmean2d);
+    float gx = gpix.x * 0.5f * (float)W, gy = gpix.y * 0.5f * (float)H;
+    float ghx = gx * pw, ghy = gy * pw;
+    float ghw = -(gx * ph.x + gy * ph.y) * pw * pw;
+    dp.x += P[0] * ghx + P[1] * ghy + P[3] * ghw;
+    dp.y += P[4] * ghx + P[5] * ghy + P[7] * ghw;
+    dp.z += P[8] * ghx + P[9] * ghy + P[11] * ghw;
+
+#if SH_DEGREE >= 0
+    {
+        __global const float *sh = shs + (size_t)i * SH_STRIDE * 3;
+        __global float *dsh = dshs + (size_t)i * SH_STRIDE * 3;
+        int cm;
+        float3 cam = (float3)(camx, camy, camz);
+        sh_color(i, p, cam, shs, &cm);
+        float3 g = vload3(i, drgb);
+        g.x = (cm & 1) ? 0.f : g.x;
+        g.y = (cm & 2) ? 0.f : g.y;
+        g.z = (cm & 4) ? 0.f : g.z;
+        float3 v = p - cam;
+        float len = sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
+        float3 d = v / len;
+        float x = d.x, y = d.y, z = d.z;
+        float3 ddx = (float3)(0.f), ddy = (float3)(0.f), ddz = (float3)(0.f);
+        float b[16];
+        b[0] = SH_C0;
+#if SH_DEGREE > 0
+        b[1] = -SH_C1 * y; b[2] = SH_C1 * z; b[3] = -SH_C1 * x;
+        ddx += -SH_C1 * vload3(3, sh);
+        ddy += -SH_C1 * vload3(1, sh);
+        ddz += SH_C1 * vload3(2, sh);
+#endif
+#if SH_DEGREE > 1
+        float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
+        b[4] = C2_0 * xy; b[5] = C2_1 * yz; b[6] = C2_2 * (2.f * zz - xx - yy);
+        b[7] = C2_3 * xz; b[8] = C2_4 * (xx - yy);
+        float3 s4 = vload3(4, sh), s5 = vload3(5, sh), s6 = vload3(6, sh), s7 = vload3(7, sh),
+               s8 = vload3(8, sh);
+        ddx += C2_0 * y * s4 - C2_2 * 2.f * x * s6 + C2_3 * z * s7 + C2_4 * 2.f * x * s8;
+        ddy += C2_0 * x * s4 + C2_1 * z * s5 - C2_2 * 2.f * y * s6 - C2_4 * 2.f * y * s8;
+        ddz += C2_1 * y * s5 + C2_2 * 4.f * z * s6 + C2_3 * x * s7;
+#endif
+#if SH_DEGREE > 2
+        b[9] = C3_0 * y * (3.f * xx - yy); b[10] = C3_1 * xy * z;
+        b[11] = C3_2 * y * (4.f * zz - xx - yy); b[12] = C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy);
+        b[13] = C3_4 * x * (4.f * zz - xx - yy); b[14] = C3_5 * z * (xx - yy);
+        b[15] = C3_6 * x * (xx - 3.f * yy);
+        float3 s9 = vload3(9, sh), s10 = vload3(10, sh), s11 = vload3(11, sh),
+               s12 = vload3(12, sh), s13 = vload3(13, sh), s14 = vload3(14, sh),
+               s15 = vload3(15, sh);
+        ddx += C3_0 * 6.f * xy * s9 + C3_1 * yz * s10 - C3_2 * 2.f * xy * s11
+             - C3_3 * 6.f * xz * s12 + C3_4 * (4.f * zz - 3.f * xx - yy) * s13
+             + C3_5 * 2.f * xz * s14 + C3_6 * 3.f * (xx - yy) * s15;
+        ddy += C3_0 * 3.f * (xx - yy) * s9 + C3_1 * xz * s10
+             + C3_2 * (4.f * zz - xx - 3.f * yy) * s11 - C3_3 * 6.f * yz * s12
+             - C3_4 * 2.f * xy * s13 - C3_5 * 2.f * yz * s14 - C3_6 * 6.f * xy * s15;
+        ddz += C3_1 * xy * s10 + C3_2 * 8.f * yz * s11
+             + C3_3 * (6.f * zz - 3.f * xx - 3.f * yy) * s12 + C3_4 * 8.f * xz * s13
+             + C3_5 * (xx - yy) * s14;
+#endif
+#if GRAD_SH
+        for (int k = 0; k < (SH_DEGREE + 1) * (SH_DEGREE + 1); ++k) vstore3(b[k] * g, k, dsh);
+#endif
+        /* direction = normalize(p - cam): dL/dv = (dL/dd - d (d . dL/dd)) / |v| */
+        float3 gd = (float3)(dot(ddx, g), dot(ddy, g), dot(ddz, g));
+        float dd = dot(d, gd);
+        dp += (gd - d * dd) / len;
+    }
+#endif
+#if GRAD_MEANS
+    vstore3(dp, i, dmeans);
+#endif
+
+#if GRAD_COV
+    float dS[6];                 /* dL/dSigma entries per matrix element (symmetric) */
+    {
+        int k = 0;
+        for (int a = 0; a < 3; ++a)
+            for (int c = a; c < 3; ++c, ++k)
+                dS[k] = ga * T[a] * T[c] + gb * (T[a] * T[3 + c] + T[3 + a] * T[c])
+                      + gc * T[3 + a] * T[3 + c];
+    }
+#if COV_MODE == 2
+    /* off-diagonal entries are stored once and used twice */
+    dcov3d[i * 6 + 0] = dS[0]; dcov3d[i * 6 + 1] = 2.f * dS[1]; dcov3d[i * 6 + 2] = 2.f * dS[2];
+    dcov3d[i * 6 + 3] = dS[3]; dcov3d[i * 6 + 4] = 2.f * dS[4]; dcov3d[i * 6 + 5] = dS[5];
+#elif COV_MODE == 1
+    dscales[i] = 2.f * s.x * mod * (dS[0] + dS[3] + dS[5]);
+#else
+    {
+        const int idx[9] = {0, 1, 2, 1, 3, 4, 2, 4, 5};
+        float sv[3] = {s.x, s.y, s.z};
+        float M[9], dM[9], dR[9];
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c) M[r * 3 + c] = R[r * 3 + c] * sv[c];
+        /* Sigma = M M^T: dL/dM = 2 dL/dSigma M */
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c)
+                dM[r * 3 + c] = 2.f * (dS[idx[r * 3 + 0]] * M[0 * 3 + c]
+                                     + dS[idx[r * 3 + 1]] * M[1 * 3 + c]
+                                     + dS[idx[r * 3 + 2]] * M[2 * 3 + c]);
+        float3 dsc = (float3)(0.f);
+        for (int r = 0; r < 3; ++r) {
+            dsc.x += dM[r * 3 + 0] * R[r * 3 + 0];
+            dsc.y += dM[r * 3 + 1] * R[r * 3 + 1];
+            dsc.z += dM[r * 3 + 2] * R[r * 3 + 2];
+        }
+        for (int r = 0; r < 3; ++r)
+            for (int c = 0; c < 3; ++c) dR[r * 3 + c] = dM[r * 3 + c] * sv[c];
+        vstore3(dsc * mod, i, dscales);
+        float4 q = vload4(i, quats);
+        float qr = q.x, qx = q.y, qy = q.z, qz = q.w;
+        float4 dq;
+        dq.x = 2.f * (-qz * dR[1] + qy * dR[2] + qz * dR[3] - qx * dR[5] - qy * dR[6] + qx * dR[7]);
+        dq.y = 2.f * (qy * dR[1] + qz * dR[2] + qy * dR[3] - 2.f * qx * dR[4] - qr * dR[5]
+                      + qz * dR[6] + qr * dR[7] - 2.f * qx * dR[8]);
+        dq.z = 2.f * (-2.f * qy * dR[0] + qx * dR[1] + qr * dR[2] + qx * dR[3] + qz * dR[5]
+                      - qr * dR[6] + qz * dR[7] - 2.f * qy * dR[8]);
+        dq.w = 2.f * (-2.f * qz * dR[0] - qr * dR[1] + qx * dR[2] + qr * dR[3] - 2.f * qz * dR[4]
+                      + qy * dR[5] + qx * dR[6] + qy * dR[7]);
+        vstore4(dq, i, dquats);
+    }
+#endif
+#endif
+}

@@ -1,0 +1,172 @@
+"""Each stage of the OpenCL rasterizer against its pure-torch twin (float64), forward and
+gradients, on the same inputs -- so a failure names the stage (gsplat's test layout)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gavatar_cl.ops import bin as cl_bin
+from gavatar_cl.ops import blend as cl_blend
+from gavatar_cl.ops import project as cl_project
+from gavatar_cl.reference import bin as ref_bin
+from gavatar_cl.reference import blend as ref_blend
+from gavatar_cl.reference import project as ref_project
+from gavatar_cl.settings import RasterSettings
+from tests.helpers import U32, as_dtype, camera, random_scene, tol
+
+PROJ_CASES = {
+    "aniso_rgb": dict(),
+    "iso_rgb": dict(iso=True),
+    "cov3d_rgb": dict(cov=True),
+    "aniso_sh0": dict(sh_degree=0),
+    "aniso_sh1": dict(sh_degree=1),
+    "aniso_sh2": dict(sh_degree=2),
+    "aniso_sh3": dict(sh_degree=3),
+    "iso_sh3": dict(iso=True, sh_degree=3),
+}
+
+
+def _proj_inputs(scene):
+    return [scene[k] for k in ("means3D", "scales", "rotations", "cov3D_precomp", "shs")]
+
+
+@pytest.mark.parametrize("case", list(PROJ_CASES))
+def test_project_matches_reference(case):
+    kw = PROJ_CASES[case]
+    settings = camera(sh_degree=kw.get("sh_degree") or 0)
+    scene64 = random_scene(n=400, seed=3, **kw)
+    scene32 = as_dtype(scene64, torch.float32)
+    ins64 = [t.clone().requires_grad_() if t is not None else None for t in _proj_inputs(scene64)]
+    ins32 = [t.clone().requires_grad_() if t is not None else None for t in _proj_inputs(scene32)]
+    out64 = ref_project.project(*ins64, settings)
+    out32 = cl_project.project(*ins32, settings)
+    m64, c64, d64, r64, t64, rgb64 = out64
+    m32, c32, d32, r32, t32, rgb32 = out32
+    # Culling and radii are decisions on float values: a ceil() at an integer boundary may
+    # flip between float32 and float64; there must be (almost) none.
+    assert (r64 > 0).sum() > 100
+    flips = (r64 != r32)
+    assert int(flips.sum()) <= 1
+    keep = (~flips) & (r64 > 0)
+    # Projection: ~20 flops deep, relative 64u on pixel positions of size ~W.
+    torch.testing.assert_close(m32.double()[keep], m64[keep], rtol=0, atol=64 * U32 * 64)
+    torch.testing.assert_close(c32.double()[keep], c64[keep], rtol=256 * U32,
+                               atol=256 * U32 * float(c64[keep].detach().abs().max()))
+    torch.testing.assert_close(d32.double()[keep], d64[keep], rtol=16 * U32, atol=0)
+    assert torch.equal(t32[keep], t64[keep].to(torch.int32))
+    if rgb64.numel():
+        torch.testing.assert_close(rgb32.double()[keep], rgb64[keep], rtol=0, atol=64 * U32)
+    # Gradients: a random linear functional of the differentiable outputs.
+    g = torch.Generator().manual_seed(7)
+    w = [torch.randn(t.shape, generator=g, dtype=torch.float64) * keep[:, None]
+         for t in (m64, c64)]
+    loss64 = (m64 * w[0]).sum() + (c64 * w[1]).sum()
+    loss32 = (m32 * w[0].float()).sum() + (c32 * w[1].float()).sum()
+    if rgb64.numel():
+        wr = torch.randn(rgb64.shape, generator=g, dtype=torch.float64) * keep[:, None]
+        loss64 = loss64 + (rgb64 * wr).sum()
+        loss32 = loss32 + (rgb32 * wr.float()).sum()
+    loss64.backward()
+    loss32.backward()
+    names = ["means3D", "scales", "rotations", "cov3D_precomp", "shs"]
+    for name, a, b in zip(names, ins64, ins32, strict=True):
+        if a is None:
+            continue
+        ga, gb = a.grad, b.grad.double()
+        scale = float(ga.abs().max())
+        assert scale > 0, name
+        # The conic's derivatives chain through the 2x2 inverse (condition ~ the splat's
+        # anisotropy, up to ~1e3 here): 256u x that condition, relative to the largest.
+        torch.testing.assert_close(gb, ga, rtol=0, atol=256 * U32 * 1e3 * scale, msg=name)
+
+
+def _binned(settings: RasterSettings, scene, dtype=torch.float64):
+    s = as_dtype(scene, dtype)
+    out = ref_project.project(s["means3D"], s["scales"], s["rotations"], s["cov3D_precomp"],
+                              s["shs"], settings)
+    return out
+
+
+@pytest.mark.parametrize("sort_mode", ["depth_first", "key64"])
+def test_bin_matches_reference(sort_mode):
+    settings = camera(W=70, H=37, sort_mode=sort_mode)
+    m2d, con, depth, radii, tiles, _ = _binned(settings, random_scene(n=500, seed=5),
+                                               torch.float32)
+    # identical depths on purpose: ties must keep Gaussian order in both implementations
+    depth = depth.clone()
+    depth[::7] = depth[3]
+    b_ref = ref_bin.bin_gaussians(m2d, radii, depth, tiles, settings)
+    b_cl = cl_bin.bin_gaussians(m2d, radii, depth, tiles, settings)
+    assert b_cl.num_intersections == b_ref.num_intersections > 500
+    for t in range(settings.num_tiles):
+        s0, e0 = b_ref.ranges[t].tolist()
+        s1, e1 = b_cl.ranges[t].tolist()
+        assert e0 - s0 == e1 - s1, t
+        assert torch.equal(b_ref.gid[s0:e0], b_cl.gid[s1:e1]), t
+    # each Gaussian's slots are its own, contiguous: the backward's reduction relies on it
+    for b in (b_ref, b_cl):
+        slot_owner = torch.full((b.num_intersections,), -1, dtype=torch.int32)
+        slot_owner[b.slots.long()] = b.gid
+        expected = torch.full_like(slot_owner, -1)
+        for g in torch.nonzero(b.tiles).reshape(-1).tolist():
+            off = int(b.slot_offset[g])
+            expected[off:off + int(b.tiles[g])] = g
+        assert torch.equal(slot_owner, expected)
+
+
+BLEND_CASES = {
+    "opacity": dict(),
+    "fixed_opacity": dict(fixed_opacity=0.7),
+    "exact_alpha_grad": dict(exact_alpha_grad=True),
+    "opaque_capped": dict(fixed_opacity=1.0),
+    "opaque_capped_exact": dict(fixed_opacity=1.0, exact_alpha_grad=True),
+}
+
+
+@pytest.mark.parametrize("rows", ["16", "4", "1"])
+@pytest.mark.parametrize("case", list(BLEND_CASES))
+def test_blend_matches_reference(case, rows, monkeypatch):
+    """Blend forward and every gradient; ROWS=1 is the GPU layout, 16 the CPU one."""
+    monkeypatch.setenv("GAVATAR_BLEND_ROWS", rows)
+    settings = camera(W=53, H=45, **BLEND_CASES[case])
+    scene = random_scene(n=350, seed=11, scale=(-2.8, 0.4),
+                         opacity=(0.3, 1.0) if "capped" not in case else (0.3, 0.9))
+    m2d, con, depth, radii, tiles, _ = _binned(settings, scene)
+    binning = ref_bin.bin_gaussians(m2d.float(), radii, depth.float(), tiles, settings)
+    colors = scene["colors_precomp"]
+    opac = scene["opacities"].reshape(-1)
+    bg = settings.bg.double()
+    g = torch.Generator().manual_seed(2)
+    w_img = torch.randn(3, 45, 53, generator=g, dtype=torch.float64)
+    w_T = torch.randn(45, 53, generator=g, dtype=torch.float64)
+
+    def run(mod, dt):
+        ins = [t.detach().to(dt).clone().requires_grad_() for t in (m2d, con, opac, colors, bg)]
+        img, T, nc = mod.blend(*ins, binning, settings)
+        ((img * w_img.to(dt)).sum() + (T * w_T.to(dt)).sum()).backward()
+        return img.detach().double(), T.detach().double(), nc, [
+            i.grad.double() if i.grad is not None else None for i in ins]
+
+    img64, T64, nc64, g64 = run(ref_blend, torch.float64)
+    img32, T32, nc32, g32 = run(cl_blend, torch.float32)
+    band, in_band = ref_blend.threshold_band(m2d, con, opac, colors, bg, binning, settings,
+                                             rel=1e-4)
+    assert float(band.float().mean()) < 0.02, "scene too close to the thresholds to test"
+    ok = ~band
+    k_max = int(nc64.max())
+    assert k_max >= 5
+    torch.testing.assert_close(img32[:, ok], img64[:, ok], rtol=0, atol=tol(k_max, 1.0))
+    torch.testing.assert_close(T32[ok], T64[ok], rtol=0, atol=tol(k_max, 1.0))
+    assert torch.equal(nc32[ok], nc64[ok])
+    # Gaussians drawn in a band pixel may see a flipped branch: compare the others.
+    assert float(in_band.float().mean()) < 0.1
+    names = ["means2d", "conics", "opacities", "colors", "bg"]
+    for name, a, b in zip(names, g64, g32, strict=True):
+        if name == "opacities" and settings.fixed_opacity is not None:
+            assert b is None or not b.any()
+            continue
+        sel = ~in_band if name != "bg" else slice(None)
+        scale = float(a.abs().max())
+        assert scale > 0, name
+        torch.testing.assert_close(b[sel], a[sel], rtol=0, atol=tol(k_max, scale), msg=name)
