@@ -50,6 +50,7 @@ def avatar_scene(n: int = 100_000, size: int = 512, seed: int = 0):
                                fixed_opacity=1.0)
     return {"means3D": means.float(), "scales": scales.float(), "rotations": None,
             "opacities": None, "colors_precomp": colors.float(), "shs": None,
+            "cov3D_precomp": None,
             "settings": settings}
 
 
@@ -66,4 +67,4 @@ def general_scene(n: int = 100_000, size: int = 512, seed: int = 0):
                                fov_K(size, size, 50.0), size, size, bg=(0.0, 0.0, 0.0),
                                sh_degree=3)
     return {"means3D": means, "scales": scales, "rotations": quats, "opacities": opac,
-            "colors_precomp": None, "shs": shs, "settings": settings}
+            "colors_precomp": None, "shs": shs, "cov3D_precomp": None, "settings": settings}

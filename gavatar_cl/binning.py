@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 
@@ -31,7 +32,7 @@ class Binning:
 
 def count_intersections(tiles: torch.Tensor, limit: int) -> int:
     """Total tile intersections, refused with a clear error beyond ``limit``."""
-    m = int(tiles.sum(dtype=torch.int64))
+    m = int(tiles.detach().numpy().sum(dtype=np.int64))  # numpy: see validate.py
     if m > limit:
         raise RuntimeError(
             f"the scene makes {m} tile intersections, more than max_intersections={limit} "

@@ -45,6 +45,23 @@ class _ScreenGrad(torch.autograd.Function):
         return g, gs, None, None
 
 
+class _OneMinus(torch.autograd.Function):
+    """1 - x for CPU tensors, computed by numpy: torch's threaded elementwise ops stall
+    beside busy OpenCL CPU worker threads (see validate.py)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return torch.from_numpy(1.0 - x.detach().numpy())
+
+    @staticmethod
+    def backward(ctx, g):
+        return -g
+
+
+def _one_minus(x: torch.Tensor) -> torch.Tensor:
+    return _OneMinus.apply(x) if x.device.type == "cpu" else 1.0 - x
+
+
 def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales, rotations,
                         cov3D_precomp, settings: RasterSettings, backend: str | None = None):
     """Render one image. Returns ``(color[3,H,W], radii[N] int32, extras)``.
@@ -84,7 +101,7 @@ def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales
             rotations = None  # isotropic: rotation does not change the covariance
     if settings.fixed_opacity is None:
         opacities = V.tensor("opacities", opacities, (None, None), backend=be) \
-            if opacities is not None and opacities.dim() == 2 else \
+            if isinstance(opacities, torch.Tensor) and opacities.dim() == 2 else \
             V.tensor("opacities", opacities, (None,), backend=be)
         if opacities.dim() == 2 and opacities.shape[1] != 1:
             raise ValueError(
@@ -117,7 +134,7 @@ def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales
     binning = bin_gaussians(means2d.detach(), radii, depths, tiles, settings)
     bg = settings.bg.to(dt)
     image, final_T, n_contrib = blend(means2d, conics, opacities, rgb, bg, binning, settings)
-    extras = {"alpha": 1.0 - final_T, "n_contrib": n_contrib, "means2d": means2d,
+    extras = {"alpha": _one_minus(final_T), "n_contrib": n_contrib, "means2d": means2d,
               "depths": depths, "num_intersections": binning.num_intersections}
     return image, radii, extras
 

@@ -1,8 +1,19 @@
-"""Input checks shared by the public entry points: clear errors naming the argument."""
+"""Input checks shared by the public entry points: clear errors naming the argument.
+
+Checks of CPU tensors run in numpy (single-threaded, on a zero-copy view): torch's
+multi-threaded reductions stall for milliseconds when the OpenCL CPU runtime's worker
+threads hold the cores, and these checks run on every call.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+
+def host(t: torch.Tensor) -> np.ndarray:
+    """A numpy view of a CPU tensor (no copy)."""
+    return t.detach().numpy()
 
 
 def tensor(name: str, t, shape: tuple, *, backend: str, optional: bool = False):
@@ -29,7 +40,10 @@ def tensor(name: str, t, shape: tuple, *, backend: str, optional: bool = False):
             f"{name} is on {t.device}; the OpenCL backend takes CPU tensors (it picks its own "
             "OpenCL device: PYOPENCL_CTX)"
         )
-    if not torch.isfinite(t).all():
+    if t.device.type == "meta":
+        raise ValueError(f"{name} is a meta tensor (no data); pass a tensor that holds values")
+    finite = np.isfinite(host(t)).all() if t.device.type == "cpu" else torch.isfinite(t).all()
+    if not finite:
         raise ValueError(f"{name} contains NaN or Inf")
     return t if t.is_contiguous() else t.contiguous()
 
@@ -41,16 +55,21 @@ def same_rows(n: int, **tensors) -> None:
 
 
 def nonnegative(name: str, t) -> None:
-    if t is not None and t.numel() and bool((t < 0).any()):
+    if t is not None and t.numel() and bool((_np(t) < 0).any()):
         raise ValueError(f"{name} has negative entries (scales must be >= 0; pass exp(log_scale))")
 
 
 def unit_interval(name: str, t) -> None:
-    if t is not None and t.numel() and bool(((t < 0) | (t > 1)).any()):
+    if t is not None and t.numel() and bool(((_np(t) < 0) | (_np(t) > 1)).any()):
         raise ValueError(f"{name} must lie in [0, 1] (pass sigmoid(logit))")
 
 
 def nonzero_rows(name: str, t) -> None:
-    if t is not None and t.numel() and bool((t == 0).all(dim=1).any()):
-        i = int(torch.nonzero((t == 0).all(dim=1))[0])
+    zero = (_np(t) == 0).all(1) if t is not None and t.numel() else None
+    if zero is not None and zero.any():
+        i = int(np.flatnonzero(zero)[0])
         raise ValueError(f"{name}[{i}] is the zero quaternion, which has no rotation")
+
+
+def _np(t: torch.Tensor):
+    return host(t) if t.device.type == "cpu" else t

@@ -58,9 +58,9 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
     const int tile = get_global_id(1);
     const int tx = tile % grid_x, ty = tile / grid_x;
     const int py0 = ty * TILE + item * ROWS;
-    const int nrows = max(0, min(ROWS, H - py0));
+    const int nrows = imax(0, imin(ROWS, H - py0));
     const int x0 = tx * TILE;
-    const int ncols = min(TILE, W - x0);
+    const int ncols = imin(TILE, W - x0);
     const int start = ranges[2 * tile];
     const int hw = H * W;
 
@@ -84,20 +84,20 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
             bgdot[p] = bg_r * dr[p] + bg_g * dg[p] + bg_b * db[p] + (ok ? dfinal_T[pix] : 0.f);
             acc_r[p] = 0.f; acc_g[p] = 0.f; acc_b[p] = 0.f;
             last_a[p] = 0.f; last_r[p] = 0.f; last_g[p] = 0.f; last_b[p] = 0.f;
-            my_last = max(my_last, last[p]);
+            my_last = imax(my_last, last[p]);
         }
 #if NITEMS > 1
     item_last[item] = my_last;
     barrier(CLK_LOCAL_MEM_FENCE);
     int tile_last = 0;
-    for (int i = 0; i < NITEMS; ++i) tile_last = max(tile_last, item_last[i]);
+    for (int i = 0; i < NITEMS; ++i) tile_last = imax(tile_last, item_last[i]);
 #else
     int tile_last = my_last;
 #endif
 
     uint live[ROWS];          /* pixels with a contributor in the current batch, per row */
     for (int kb = tile_last; kb > 0; kb -= TILE) {
-        int kn = min(TILE, kb);
+        int kn = imin(TILE, kb);
         for (int r = 0; r < ROWS; ++r) {
             uint bits = 0u;
             for (int c = 0; c < TILE; ++c)
@@ -189,4 +189,108 @@ __kernel void reduce_slots(const int n, __global const int *slot_offset,
     for (int k = 0; k < cnt; ++k)
         for (int q = 0; q < NG; ++q) s[q] += src[k * NG + q];
     for (int q = 0; q < NG; ++q) out[g * NG + q] = s[q];
+}
+
+/* blend_bwd_vec  global (1, num_tiles), local (1, 1): the CPU form, mirror of blend_fwd_vec.
+ * Rows are float16 (lane = column); a splat's gradient is accumulated lane-wise over its
+ * rows, then summed over the lanes in a fixed order (hsum16) into its slot. Same inputs,
+ * outputs and variants as blend_bwd (ROWS does not apply). */
+__kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
+                            __global const float *recs, __global const int *gid,
+                            __global const int *ranges, const float bg_r, const float bg_g,
+                            const float bg_b, __global const float *final_T,
+                            __global const int *n_contrib, __global const float *dimage,
+                            __global const float *dfinal_T, __global const uint *slots,
+                            __global float *grads)
+{
+    const int tile = get_global_id(1);
+    const int tx = tile % grid_x, ty = tile / grid_x;
+    const int py0 = ty * TILE;
+    const int nrows = imin(TILE, H - py0);
+    const int x0 = tx * TILE;
+    const int ncols = imin(TILE, W - x0);
+    const int start = ranges[2 * tile];
+    const int hw = H * W;
+
+    float16 T[TILE], dr[TILE], dg[TILE], db[TILE], acc_r[TILE], acc_g[TILE], acc_b[TILE];
+    float16 last_a[TILE], last_r[TILE], last_g[TILE], last_b[TILE], Tfin[TILE], bgdot[TILE];
+    int16 last[TILE];
+    int tile_last = 0;
+    for (int r = 0; r < TILE; ++r) {
+        float t[TILE], a[TILE], b[TILE], c3[TILE], e[TILE];
+        int l[TILE];
+        for (int c = 0; c < TILE; ++c) {
+            int pix = (py0 + r) * W + x0 + c;
+            int ok = r < nrows && c < ncols;
+            t[c] = ok ? final_T[pix] : 1.f;
+            l[c] = ok ? n_contrib[pix] : 0;
+            a[c] = ok ? dimage[pix] : 0.f;
+            b[c] = ok ? dimage[hw + pix] : 0.f;
+            c3[c] = ok ? dimage[2 * hw + pix] : 0.f;
+            e[c] = ok ? dfinal_T[pix] : 0.f;
+            tile_last = imax(tile_last, l[c]);
+        }
+        T[r] = vload16(0, t); Tfin[r] = T[r]; last[r] = vload16(0, l);
+        dr[r] = vload16(0, a); dg[r] = vload16(0, b); db[r] = vload16(0, c3);
+        /* final_T enters through T bg and as an output: see blend_bwd */
+        bgdot[r] = bg_r * dr[r] + bg_g * dg[r] + bg_b * db[r] + vload16(0, e);
+        acc_r[r] = (float16)(0.f); acc_g[r] = (float16)(0.f); acc_b[r] = (float16)(0.f);
+        last_a[r] = (float16)(0.f); last_r[r] = (float16)(0.f); last_g[r] = (float16)(0.f);
+        last_b[r] = (float16)(0.f);
+    }
+
+    for (int k = tile_last - 1; k >= 0; --k) {
+        __global const float *rec = recs + (size_t)gid[start + k] * REC;
+        int r0, r1;
+        if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
+        int16 cols = splat_cols16(rec, x0);
+        float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
+        float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
+        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        const int16 kv = (int16)(k);
+        float16 g0 = 0.f, g1 = 0.f, g2 = 0.f, g3 = 0.f, g4 = 0.f, g5 = 0.f, g6 = 0.f,
+                g7 = 0.f, g8 = 0.f;
+        int touched = 0;
+        for (int r = r0; r <= r1; ++r) {
+            int16 cand = cols & (kv < last[r]);
+            if (!any16(cand)) continue;
+            float dy = my - (float)(py0 + r);
+            float16 dx, G;
+            float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
+            int16 use = cand & (alpha > 0.0f);
+            if (!any16(use)) continue;
+            touched = 1;
+            float16 one_m = 1.f - alpha;
+            T[r] = sel16(T[r], T[r] / one_m, use);
+            float16 wgt = sel16((float16)(0.f), alpha * T[r], use);
+            g6 += wgt * dr[r]; g7 += wgt * dg[r]; g8 += wgt * db[r];
+            acc_r[r] = sel16(acc_r[r], last_a[r] * last_r[r] + (1.f - last_a[r]) * acc_r[r], use);
+            acc_g[r] = sel16(acc_g[r], last_a[r] * last_g[r] + (1.f - last_a[r]) * acc_g[r], use);
+            acc_b[r] = sel16(acc_b[r], last_a[r] * last_b[r] + (1.f - last_a[r]) * acc_b[r], use);
+            last_r[r] = sel16(last_r[r], (float16)(col.x), use);
+            last_g[r] = sel16(last_g[r], (float16)(col.y), use);
+            last_b[r] = sel16(last_b[r], (float16)(col.z), use);
+            float16 dL_da = (col.x - acc_r[r]) * dr[r] + (col.y - acc_g[r]) * dg[r]
+                          + (col.z - acc_b[r]) * db[r];
+            dL_da = dL_da * T[r] + (-Tfin[r] / one_m) * bgdot[r];
+            last_a[r] = sel16(last_a[r], alpha, use);
+#if EXACT_ALPHA_GRAD
+            use &= ~(o * G > ALPHA_MAX);   /* capped: alpha does not move */
+#endif
+            dL_da = sel16((float16)(0.f), dL_da, use);
+            g5 += G * dL_da;
+            float16 dL_dG = o * dL_da;
+            float16 gdx = G * dx, gdy = G * dy;
+            g0 += dL_dG * (-gdx * con.x - gdy * con.y);
+            g1 += dL_dG * (-gdy * con.z - gdx * con.y);
+            g2 += -0.5f * gdx * dx * dL_dG;
+            g3 += -gdx * dy * dL_dG;
+            g4 += -0.5f * gdy * dy * dL_dG;
+        }
+        if (touched) {
+            float s[NG] = {hsum16(g0), hsum16(g1), hsum16(g2), hsum16(g3), hsum16(g4),
+                           hsum16(g5), hsum16(g6), hsum16(g7), hsum16(g8)};
+            store_grad(grads + (size_t)slots[start + k] * NG, s);
+        }
+    }
 }

@@ -57,10 +57,10 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
     const int tile = get_global_id(1);
     const int tx = tile % grid_x, ty = tile / grid_x;
     const int py0 = ty * TILE + item * ROWS;
-    const int nrows = min(ROWS, H - py0);
+    const int nrows = imin(ROWS, H - py0);
     if (nrows <= 0) return;
     const int x0 = tx * TILE;
-    const int ncols = min(TILE, W - x0);
+    const int ncols = imin(TILE, W - x0);
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
 
     float T[NPIX], Cr[NPIX], Cg[NPIX], Cb[NPIX];
@@ -114,4 +114,81 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
             final_T[pix] = T[p];
             n_contrib[pix] = last[p];
         }
+}
+
+/* blend_fwd_vec  global (1, num_tiles), local (1, 1): the CPU form. One work-item per tile;
+ * each of its rows is a float16 (lane = column), so every (splat, row) pair is a handful of
+ * 16-wide vector operations instead of a scalar loop over columns. Same rules, inputs and
+ * outputs as blend_fwd. */
+__kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
+                            __global const float *recs, __global const int *gid,
+                            __global const int *ranges, const float bg_r, const float bg_g,
+                            const float bg_b, __global float *image, __global float *final_T,
+                            __global int *n_contrib)
+{
+    const int tile = get_global_id(1);
+    const int tx = tile % grid_x, ty = tile / grid_x;
+    const int py0 = ty * TILE;
+    const int nrows = imin(TILE, H - py0);
+    const int x0 = tx * TILE;
+    const int ncols = imin(TILE, W - x0);
+    const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
+
+    float16 T[TILE], Cr[TILE], Cg[TILE], Cb[TILE];
+    int16 last[TILE], live[TILE];
+    const int16 in_image = convert_int16(LANES) < ncols;
+    int rows_left = nrows;
+    for (int r = 0; r < TILE; ++r) {
+        T[r] = (float16)(1.f); Cr[r] = (float16)(0.f); Cg[r] = (float16)(0.f);
+        Cb[r] = (float16)(0.f); last[r] = (int16)(0);
+        live[r] = r < nrows ? in_image : (int16)(0);
+    }
+
+    for (int j = start; j < end && rows_left > 0; ++j) {
+        __global const float *rec = recs + (size_t)gid[j] * REC;
+        int r0, r1;
+        if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
+        int16 cols = splat_cols16(rec, x0);
+        float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
+        float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
+        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        const int16 pos = (int16)(j - start + 1);
+        for (int r = r0; r <= r1; ++r) {
+            int16 cand = cols & live[r];
+            if (!any16(cand)) continue;
+            float dy = my - (float)(py0 + r);
+            float16 dx, G;
+            float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
+            int16 use = cand & (alpha > 0.0f);
+            if (!any16(use)) continue;
+            float16 test_T = T[r] * (1.f - alpha);
+            int16 stop = use & (test_T < T_MIN);
+            int16 blend = use & ~stop;
+            float16 w = alpha * T[r];
+            Cr[r] = sel16(Cr[r], Cr[r] + col.x * w, blend);
+            Cg[r] = sel16(Cg[r], Cg[r] + col.y * w, blend);
+            Cb[r] = sel16(Cb[r], Cb[r] + col.z * w, blend);
+            T[r] = sel16(T[r], test_T, blend);
+            last[r] = seli16(last[r], pos, blend);
+            if (any16(stop)) {
+                live[r] &= ~stop;
+                if (!any16(live[r])) --rows_left;
+            }
+        }
+    }
+    const int hw = H * W;
+    for (int r = 0; r < nrows; ++r) {
+        float t[TILE], cr[TILE], cg[TILE], cb[TILE];
+        int l[TILE];
+        vstore16(T[r], 0, t); vstore16(Cr[r], 0, cr); vstore16(Cg[r], 0, cg);
+        vstore16(Cb[r], 0, cb); vstore16(last[r], 0, l);
+        for (int c = 0; c < ncols; ++c) {
+            int pix = (py0 + r) * W + x0 + c;
+            image[pix] = cr[c] + t[c] * bg_r;
+            image[hw + pix] = cg[c] + t[c] * bg_g;
+            image[2 * hw + pix] = cb[c] + t[c] * bg_b;
+            final_T[pix] = t[c];
+            n_contrib[pix] = l[c];
+        }
+    }
 }

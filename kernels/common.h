@@ -33,6 +33,25 @@
  * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
 #pragma OPENCL FP_CONTRACT OFF
 
+/* Plain-C forms of min/max/clamp/select/any for the hot loops: some OpenCL CPU runtimes
+ * (PoCL's distro builds) call their builtins out of line, which costs more than the
+ * arithmetic around them. The semantics are the builtins' for non-NaN inputs. */
+inline int imin(int a, int b) { return a < b ? a : b; }
+inline int imax(int a, int b) { return a > b ? a : b; }
+inline float fclamp(float v, float lo, float hi) { return v < lo ? lo : (v > hi ? hi : v); }
+inline float16 sel16(float16 a, float16 b, int16 m)   /* m lanes -1: b, 0: a */
+{
+    return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
+}
+inline int16 seli16(int16 a, int16 b, int16 m) { return (a & ~m) | (b & m); }
+inline int any16(int16 m)
+{
+    int8 a = m.lo | m.hi;
+    int4 b = a.lo | a.hi;
+    int2 c = b.lo | b.hi;
+    return (c.x | c.y) != 0;
+}
+
 /* graphdeco's ndc2Pix: pixel (x, y) has its centre at integer (x, y). */
 inline float ndc2pix(float v, int size) { return ((v + 1.0f) * (float)size - 1.0f) * 0.5f; }
 
@@ -42,10 +61,10 @@ inline float ndc2pix(float v, int size) { return ((v + 1.0f) * (float)size - 1.0
 inline void tile_rect(float2 p, float r, int grid_x, int grid_y, int2 *rmin, int2 *rmax)
 {
     float gx = (float)grid_x, gy = (float)grid_y;
-    (*rmin).x = (int)clamp((p.x - r) / (float)TILE, 0.0f, gx);
-    (*rmin).y = (int)clamp((p.y - r) / (float)TILE, 0.0f, gy);
-    (*rmax).x = (int)clamp((p.x + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gx);
-    (*rmax).y = (int)clamp((p.y + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gy);
+    (*rmin).x = (int)fclamp((p.x - r) / (float)TILE, 0.0f, gx);
+    (*rmin).y = (int)fclamp((p.y - r) / (float)TILE, 0.0f, gy);
+    (*rmax).x = (int)fclamp((p.x + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gx);
+    (*rmax).y = (int)fclamp((p.y + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gy);
 }
 
 /* The exponent of a splat at offset d = mean - pixel: -0.5 (a dx^2 + c dy^2) - b dx dy. */
@@ -107,9 +126,9 @@ inline uint col_bits(int lo, int hi)
 /* Columns (bits, relative to x0, within [0, ncols)) the splat's reach spans on any row. */
 inline uint splat_cols(__global const float *rec, int x0, int ncols)
 {
-    float a = clamp(rec[R_XLO] - (float)x0, -1.0f, (float)ncols);
-    float b = clamp(rec[R_XHI] - (float)x0, -1.0f, (float)ncols);
-    return col_bits(max((int)a, 0), min((int)b, ncols - 1));
+    float a = fclamp(rec[R_XLO] - (float)x0, -1.0f, (float)ncols);
+    float b = fclamp(rec[R_XHI] - (float)x0, -1.0f, (float)ncols);
+    return col_bits(imax((int)a, 0), imin((int)b, ncols - 1));
 }
 
 /* Columns (bits, as splat_cols) of the row at offset dy = my - row that the splat may reach.
@@ -125,18 +144,18 @@ inline uint splat_row_cols(__global const float *rec, float dy, int x0, int ncol
     float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
     float fl = floor(cx - hw) - 1.0f, fh = ceil(cx + hw) + 1.0f;
     if (isnan(fl) || isnan(fh)) return col_bits(0, ncols - 1);
-    return col_bits(max((int)clamp(fl, -1.0f, (float)ncols), 0),
-                    min((int)clamp(fh, -1.0f, (float)ncols), ncols - 1));
+    return col_bits(imax((int)fclamp(fl, -1.0f, (float)ncols), 0),
+                    imin((int)fclamp(fh, -1.0f, (float)ncols), ncols - 1));
 }
 
 /* Rows [*r0, *r1] of the rows [py0, py0 + nrows) that a splat's reach covers. */
 inline int splat_rows(__global const float *rec, int py0, int nrows, int *r0, int *r1)
 {
     if (rec[R_T] < 0.0f) return 0;
-    float a = clamp(rec[R_YLO] - (float)py0, -1.0f, (float)nrows);
-    float b = clamp(rec[R_YHI] - (float)py0, -1.0f, (float)nrows);
-    *r0 = max((int)a, 0);
-    *r1 = min((int)b, nrows - 1);
+    float a = fclamp(rec[R_YLO] - (float)py0, -1.0f, (float)nrows);
+    float b = fclamp(rec[R_YHI] - (float)py0, -1.0f, (float)nrows);
+    *r0 = imax((int)a, 0);
+    *r1 = imin((int)b, nrows - 1);
     return *r0 <= *r1;
 }
 
@@ -150,8 +169,44 @@ inline float splat_alpha(float3 con, float opacity, float dx, float dy, float *g
     float power = splat_power(con, dx, dy);
     if (power > 0.0f) return 0.0f;
     *g = exp(power);
-    float alpha = min(ALPHA_MAX, opacity * *g);
+    float alpha = opacity * *g;
+    alpha = alpha < ALPHA_MAX ? alpha : ALPHA_MAX;
     return alpha < ALPHA_MIN ? 0.0f : alpha;
+}
+
+/* Row-vector form (blend_*_vec, CPUs): a tile row is one float16, lane c = column x0 + c.
+ * The forward and backward both take alpha from splat_alpha16, so they agree bit for bit
+ * (they must not mix it with the scalar splat_alpha: exp's vector and scalar forms may
+ * differ in the last ulp). */
+#define LANES ((float16)(0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f, 8.f, 9.f, 10.f, 11.f, 12.f, \
+                         13.f, 14.f, 15.f))
+
+/* Lanes (-1 = set) of the columns the splat's reach spans, as splat_cols. */
+inline int16 splat_cols16(__global const float *rec, int x0)
+{
+    float16 x = LANES + (float)x0;
+    return (x >= rec[R_XLO]) & (x <= rec[R_XHI]);
+}
+
+/* alpha over a row (0 where skipped: power > 0 or alpha < 1/255); *g gets exp(power). */
+inline float16 splat_alpha16(float3 con, float opacity, float mx, int x0, float dy,
+                             float16 *dx, float16 *g)
+{
+    *dx = (mx - (float)x0) - LANES;
+    float16 power = -0.5f * (con.x * *dx * *dx + con.z * dy * dy) - con.y * *dx * dy;
+    *g = exp(power);
+    float16 alpha = opacity * *g;
+    alpha = sel16(alpha, (float16)(ALPHA_MAX), alpha > ALPHA_MAX);
+    return sel16(alpha, (float16)(0.0f), (power > 0.0f) | (alpha < ALPHA_MIN));
+}
+
+/* Sum of the 16 lanes, in a fixed order. */
+inline float hsum16(float16 v)
+{
+    float8 a = v.lo + v.hi;
+    float4 b = a.lo + a.hi;
+    float2 c = b.lo + b.hi;
+    return c.x + c.y;
 }
 
 #endif

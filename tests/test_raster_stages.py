@@ -124,10 +124,11 @@ BLEND_CASES = {
 }
 
 
-@pytest.mark.parametrize("rows", ["16", "4", "1"])
+@pytest.mark.parametrize("rows", ["vec", "16", "4", "1"])
 @pytest.mark.parametrize("case", list(BLEND_CASES))
 def test_blend_matches_reference(case, rows, monkeypatch):
-    """Blend forward and every gradient; ROWS=1 is the GPU layout, 16 the CPU one."""
+    """Blend forward and every gradient, in every layout: "vec" is the CPU one, 1 the GPU
+    one."""
     monkeypatch.setenv("GAVATAR_BLEND_ROWS", rows)
     settings = camera(W=53, H=45, **BLEND_CASES[case])
     scene = random_scene(n=350, seed=11, scale=(-2.8, 0.4),

@@ -72,7 +72,9 @@ class Transfer:
                 self._outputs.append((t, buf, None))
             return buf
         if write:
-            buf = cl.Buffer(self.rt.context, mf.READ_WRITE, t.numel() * t.element_size())
+            # initialised from t: kernels may write only part of an output (tile ranges)
+            buf = cl.Buffer(self.rt.context, mf.READ_WRITE | mf.COPY_HOST_PTR,
+                            hostbuf=host.numpy())
             self._outputs.append((t, buf, torch.empty_like(host)))
             return buf
         return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR,
@@ -108,3 +110,13 @@ def i32(x) -> np.int32:
 
 def f32(x) -> np.float32:
     return np.float32(x)
+
+
+def host_zeros(*shape, dtype=torch.float32) -> torch.Tensor:
+    """A zero CPU tensor filled by numpy: torch.zeros fills with its thread pool, which
+    stalls for milliseconds beside busy OpenCL CPU worker threads."""
+    if len(shape) == 1 and not isinstance(shape[0], int):
+        shape = tuple(shape[0])
+    t = torch.empty(shape, dtype=dtype)  # torch's allocations are 64-byte aligned
+    t.numpy().fill(0)
+    return t

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pyopencl as cl
 import torch
 
 from gavatar_cl.binning import Binning, count_intersections
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, i32
+from gavatar_cl.cl.bridge import Transfer, host_zeros, i32
 from gavatar_cl.ops.scan import exclusive_scan
 from gavatar_cl.ops.sort import sort_pairs
 from gavatar_cl.settings import RasterSettings
@@ -23,13 +24,13 @@ def bin_gaussians(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tens
     m = count_intersections(tiles, settings.max_intersections)
     i32t = dict(dtype=torch.int32)
     gid = torch.empty(m, **i32t)
-    ranges = torch.zeros(num_tiles, 2, **i32t)
+    ranges = host_zeros(num_tiles, 2, dtype=torch.int32)
     slots = torch.empty(m, **i32t)
-    slot_offset = torch.zeros(n, **i32t)
+    slot_offset = host_zeros(n, dtype=torch.int32)
     out = Binning(gid, ranges, slots, slot_offset, tiles)
     if m == 0:
         return out
-    v = int((tiles > 0).sum())
+    v = int(np.count_nonzero(tiles.numpy()))
     with Transfer(rt) as tr:
         b_tiles, b_m2d = tr.input(tiles), tr.input(means2d.detach())
         b_radii, b_depth = tr.input(radii), tr.input(depths.detach())

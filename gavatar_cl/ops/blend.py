@@ -4,26 +4,37 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pyopencl as cl
 import torch
 
 from gavatar_cl.binning import Binning
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, f32, i32
+from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32
 from gavatar_cl.settings import TILE, RasterSettings
 
 NG = 9  # per-intersection gradient: mean2d(2) conic(3) opacity(1) colour(3)
 
 
 def blend_rows(rt) -> int:
-    """Tile rows per work-item: a whole tile on CPUs (one pass over the list), one row on
-    GPUs (16 items per tile). ``GAVATAR_BLEND_ROWS`` overrides (1, 2, 4, 8 or 16)."""
+    """The blend's layout: 0 for the row-vector kernels (CPUs: one work-item per tile, rows
+    as float16), else the tile rows per work-item of the scalar kernels (GPUs: 1, sixteen
+    items per tile). ``GAVATAR_BLEND_ROWS`` overrides: vec, 1, 2, 4, 8 or 16."""
     env = os.environ.get("GAVATAR_BLEND_ROWS")
     if env:
-        if env not in ("1", "2", "4", "8", "16"):
-            raise ValueError(f"GAVATAR_BLEND_ROWS must be 1, 2, 4, 8 or 16, got {env!r}")
-        return int(env)
-    return TILE if rt.is_cpu else 1
+        if env not in ("vec", "1", "2", "4", "8", "16"):
+            raise ValueError(f"GAVATAR_BLEND_ROWS must be vec, 1, 2, 4, 8 or 16, got {env!r}")
+        return 0 if env == "vec" else int(env)
+    return 0 if rt.is_cpu else 1
+
+
+def _launch_shape(rows: int, s: RasterSettings):
+    items = 1 if rows == 0 else TILE // rows
+    return (items, s.num_tiles), (items, 1)
+
+
+def _variant(rows: int) -> tuple[str, dict]:
+    return ("_vec", {}) if rows == 0 else ("", {"ROWS": rows})
 
 
 REC = 16  # kernels/common.h: floats per packed splat record
@@ -66,8 +77,9 @@ class _Blend(torch.autograd.Function):
         rows = blend_rows(rt)
         with Transfer(rt) as tr:
             recs_buf = _pack(tr, means2d, conics, opacities, colors, fixed, recs)
-            tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd", {"ROWS": rows}),
-                      (TILE // rows, settings.num_tiles), (TILE // rows, 1),
+            suffix, var = _variant(rows)
+            tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd" + suffix, var),
+                      *_launch_shape(rows, settings),
                       *_common_args(tr, recs_buf, bg, binning, settings),
                       tr.output(image), tr.output(final_T), tr.output(n_contrib))
         ctx.binning, ctx.settings, ctx.rows = binning, settings, rows
@@ -83,24 +95,28 @@ class _Blend(torch.autograd.Function):
         n, m = recs.shape[0], b.num_intersections
         fixed = s.fixed_opacity
         if g_image is None:
-            g_image = torch.zeros(3, s.image_height, s.image_width)
+            g_image = host_zeros(3, s.image_height, s.image_width)
         if g_T is None:
-            g_T = torch.zeros(s.image_height, s.image_width)
-        g_bg = (final_T.unsqueeze(0) * g_image).sum((1, 2)) if need[4] else None
+            g_T = host_zeros(s.image_height, s.image_width)
+        # numpy: torch's threaded reductions stall beside the OpenCL CPU workers
+        g_bg = torch.from_numpy(np.einsum("chw,hw->c", g_image.numpy(), final_T.numpy())) \
+            if need[4] else None
         geom, opac, col = need[0] or need[1], need[2] and fixed is None, need[3]
         if n == 0 or m == 0 or not (geom or opac or col):
-            z = torch.zeros
+            z = host_zeros
             return (z(n, 2) if need[0] else None, z(n, 3) if need[1] else None,
                     z(n) if opac else None, z(n, 3) if col else None, g_bg, None, None)
         rt = get_runtime()
         var = {"EXACT_ALPHA_GRAD": int(s.exact_alpha_grad), "GRAD_GEOM": int(geom),
-               "GRAD_OPACITY": int(opac), "GRAD_COLOR": int(col), "ROWS": ctx.rows}
+               "GRAD_OPACITY": int(opac), "GRAD_COLOR": int(col)}
+        suffix, rows_var = _variant(ctx.rows)
         per_gauss = torch.empty(n, NG)
         with Transfer(rt) as tr:
             slot_grads = rt.alloc(4 * NG * m)
             cl.enqueue_fill_buffer(rt.queue, slot_grads, b"\0\0\0\0", 0, 4 * NG * m)
-            tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd", var),
-                      (TILE // ctx.rows, s.num_tiles), (TILE // ctx.rows, 1),
+            tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd" + suffix,
+                                            {**var, **rows_var}),
+                      *_launch_shape(ctx.rows, s),
                       *_common_args(tr, tr.input(recs), bg, b, s),
                       tr.input(final_T), tr.input(n_contrib),
                       tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, f32, i32
+from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32
 from gavatar_cl.settings import RasterSettings
 
 
@@ -78,7 +78,7 @@ class _Project(torch.autograd.Function):
         rt = get_runtime()
         var = dict(ctx.var, GRAD_MEANS=int(grad_means), GRAD_COV=int(grad_cov),
                    GRAD_SH=int(grad_sh))
-        z = torch.zeros
+        z = host_zeros
         d_means = z(n, 3) if grad_means else None
         d_scales = z(scales.shape) if grad_cov and scales is not None else None
         d_rot = z(rotations.shape) if grad_cov and rotations is not None else None

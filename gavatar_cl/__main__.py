@@ -1,0 +1,5 @@
+import sys
+
+from gavatar_cl.cli import main
+
+sys.exit(main())
