@@ -94,10 +94,10 @@ def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales
         if scales.shape[1] not in (1, 3):
             raise ValueError(f"scales must have shape [N, 3] or [N, 1], got {list(scales.shape)}")
         V.nonnegative("scales", scales)
-        if scales.shape[1] == 3:
+        if scales.shape[1] == 3 or rotations is not None:
             rotations = V.tensor("rotations", rotations, (None, 4), backend=be)
             V.nonzero_rows("rotations", rotations)
-        else:
+        if scales.shape[1] == 1:
             rotations = None  # isotropic: rotation does not change the covariance
     if settings.fixed_opacity is None:
         opacities = V.tensor("opacities", opacities, (None, None), backend=be) \
@@ -114,6 +114,9 @@ def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales
         if not isinstance(means2D, torch.Tensor) or means2D.dim() != 2 \
                 or means2D.shape[1] not in (2, 3):
             raise ValueError("means2D must be a tensor of shape [N, 2] or [N, 3]")
+    V.same_device(means3D.device, means2D=means2D, opacities=opacities, shs=shs,
+                  colors_precomp=colors, scales=scales, rotations=rotations,
+                  cov3D_precomp=cov3d)
     V.same_rows(n, means2D=means2D, opacities=opacities, shs=shs, colors_precomp=colors,
                 scales=scales, rotations=rotations, cov3D_precomp=cov3d)
     dt = means3D.dtype

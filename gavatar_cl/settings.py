@@ -84,5 +84,9 @@ def check_settings(s: RasterSettings) -> None:
     if s.sort_mode not in SORT_MODES:
         raise ValueError(
             f"raster_settings.sort_mode must be one of {SORT_MODES}, got {s.sort_mode!r}")
+    if not isinstance(s.max_intersections, int) or not 0 < s.max_intersections < 2 ** 31:
+        # binning and blending index intersections with int32
+        raise ValueError("raster_settings.max_intersections must be an int in [1, 2**31 - 1], "
+                         f"got {s.max_intersections!r}")
     if s.fixed_opacity is not None and not 0.0 <= float(s.fixed_opacity) <= 1.0:
         raise ValueError(f"fixed_opacity must be in [0, 1], got {s.fixed_opacity!r}")

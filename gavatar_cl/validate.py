@@ -48,6 +48,12 @@ def tensor(name: str, t, shape: tuple, *, backend: str, optional: bool = False):
     return t if t.is_contiguous() else t.contiguous()
 
 
+def same_device(device: torch.device, **tensors) -> None:
+    for name, t in tensors.items():
+        if t is not None and t.device != device:
+            raise ValueError(f"{name} is on {t.device} but means3D is on {device}")
+
+
 def same_rows(n: int, **tensors) -> None:
     for name, t in tensors.items():
         if t is not None and t.shape[0] != n:

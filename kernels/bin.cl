@@ -45,7 +45,7 @@ __kernel void gather_counts(const int v, __global const uint *ids, __global cons
 inline void rect_of(int g, __global const float *means2d, __global const int *radii,
                     int grid_x, int grid_y, int2 *rmin, int2 *rmax)
 {
-    tile_rect(vload2(g, means2d), (float)radii[g], grid_x, grid_y, rmin, rmax);
+    tile_rect(LD2(g, means2d), (float)radii[g], grid_x, grid_y, rmin, rmax);
 }
 
 /* Depth-first emission: rank r (depth order) writes its tiles (row-major) at offsets[r]. */

@@ -38,8 +38,8 @@ __kernel void pack_splats(const int n, __global const float *means2d,
     float o = opacities[g];
 #endif
     float rec[REC];
-    float2 m = vload2(g, means2d);
-    float3 con = vload3(g, conics), col = vload3(g, colors);
+    float2 m = LD2(g, means2d);
+    float3 con = LD3(g, conics), col = LD3(g, colors);
     rec[R_MX] = m.x; rec[R_MY] = m.y;
     rec[R_A] = con.x; rec[R_B] = con.y; rec[R_C] = con.z; rec[R_O] = o;
     rec[R_COL] = col.x; rec[R_COL + 1] = col.y; rec[R_COL + 2] = col.z;

@@ -33,7 +33,7 @@
  * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
 #pragma OPENCL FP_CONTRACT OFF
 
-/* Plain-C forms of min/max/clamp/select/any for the hot loops: some OpenCL CPU runtimes
+/* Plain-C forms of min/max/clamp/select/any/isfinite/vload/vstore for the hot loops: some OpenCL CPU runtimes
  * (PoCL's distro builds) call their builtins out of line, which costs more than the
  * arithmetic around them. The semantics are the builtins' for non-NaN inputs. */
 inline int imin(int a, int b) { return a < b ? a : b; }
@@ -44,6 +44,35 @@ inline float16 sel16(float16 a, float16 b, int16 m)   /* m lanes -1: b, 0: a */
     return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
 }
 inline int16 seli16(int16 a, int16 b, int16 m) { return (a & ~m) | (b & m); }
+inline float fmin2(float a, float b) { return a < b ? a : b; }
+inline float fmax2(float a, float b) { return a > b ? a : b; }
+inline int finite(float x) { return x == x && x != INFINITY && x != -INFINITY; }
+inline int is_nan(float x) { return x != x; }
+inline float2 ld2(__global const float *p, size_t i) { return (float2)(p[2 * i], p[2 * i + 1]); }
+inline float3 ld3(__global const float *p, size_t i)
+{
+    return (float3)(p[3 * i], p[3 * i + 1], p[3 * i + 2]);
+}
+inline float4 ld4(__global const float *p, size_t i)
+{
+    return (float4)(p[4 * i], p[4 * i + 1], p[4 * i + 2], p[4 * i + 3]);
+}
+inline void st2(float2 v, size_t i, __global float *p) { p[2 * i] = v.x; p[2 * i + 1] = v.y; }
+inline void st3(float3 v, size_t i, __global float *p)
+{
+    p[3 * i] = v.x; p[3 * i + 1] = v.y; p[3 * i + 2] = v.z;
+}
+inline void st4(float4 v, size_t i, __global float *p)
+{
+    p[4 * i] = v.x; p[4 * i + 1] = v.y; p[4 * i + 2] = v.z; p[4 * i + 3] = v.w;
+}
+/* argument order of vloadn / vstoren */
+#define LD2(i, p) ld2((p), (i))
+#define LD3(i, p) ld3((p), (i))
+#define LD4(i, p) ld4((p), (i))
+#define ST2(v, i, p) st2((v), (i), (p))
+#define ST3(v, i, p) st3((v), (i), (p))
+#define ST4(v, i, p) st4((v), (i), (p))
 inline int any16(int16 m)
 {
     int8 a = m.lo | m.hi;
@@ -111,7 +140,7 @@ inline void splat_reach(float3 con, float opacity, float mx, float my, float *re
     float hy = sqrt(con.x * t / det), hx = sqrt(con.z * t / det);
     float ylo = floor(my - hy) - 1.0f, yhi = ceil(my + hy) + 1.0f;
     float xlo = floor(mx - hx) - 1.0f, xhi = ceil(mx + hx) + 1.0f;
-    if (isnan(ylo) || isnan(yhi) || isnan(xlo) || isnan(xhi) || !isfinite(1.0f / con.x))
+    if (is_nan(ylo) || is_nan(yhi) || is_nan(xlo) || is_nan(xhi) || !finite(1.0f / con.x))
         return;
     rec[R_YLO] = ylo; rec[R_YHI] = yhi; rec[R_XLO] = xlo; rec[R_XHI] = xhi;
     rec[R_INVA] = 1.0f / con.x;
@@ -143,7 +172,7 @@ inline uint splat_row_cols(__global const float *rec, float dy, int x0, int ncol
     float hw = sqrt(disc) * inva;
     float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
     float fl = floor(cx - hw) - 1.0f, fh = ceil(cx + hw) + 1.0f;
-    if (isnan(fl) || isnan(fh)) return col_bits(0, ncols - 1);
+    if (is_nan(fl) || is_nan(fh)) return col_bits(0, ncols - 1);
     return col_bits(imax((int)fclamp(fl, -1.0f, (float)ncols), 0),
                     imin((int)fclamp(fh, -1.0f, (float)ncols), ncols - 1));
 }

@@ -70,9 +70,9 @@ inline sym3 cov3d_of(int i, __global const float *scales, __global const float *
     float v = s * s;
     S.m[0] = v; S.m[1] = 0.f; S.m[2] = 0.f; S.m[3] = v; S.m[4] = 0.f; S.m[5] = v;
 #else
-    float3 s = vload3(i, scales) * mod;
+    float3 s = LD3(i, scales) * mod;
     *s_out = s;
-    quat_to_rot(vload4(i, quats), R);
+    quat_to_rot(LD4(i, quats), R);
     /* Sigma = R diag(s^2) R^T */
     float M[9];
     for (int r = 0; r < 3; ++r) {
@@ -113,8 +113,8 @@ inline void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, flo
     float txtz = st->pv.x / tz, tytz = st->pv.y / tz;
     st->xin = (txtz >= -limx && txtz <= limx);
     st->yin = (tytz >= -limy && tytz <= limy);
-    st->tx = min(limx, max(-limx, txtz)) * tz;
-    st->ty = min(limy, max(-limy, tytz)) * tz;
+    st->tx = fmin2(limx, fmax2(-limx, txtz)) * tz;
+    st->ty = fmin2(limy, fmax2(-limy, tytz)) * tz;
     float j00 = fx / tz, j02 = -(fx * st->tx) / (tz * tz);
     float j11 = fy / tz, j12 = -(fy * st->ty) / (tz * tz);
     /* Rcam = V3^T: Rcam[r][c] = V[4c + r] */
@@ -140,26 +140,26 @@ inline float3 sh_color(int i, float3 p, float3 cam, __global const float *shs, i
     float3 d = p - cam;
     d = d / sqrt(d.x * d.x + d.y * d.y + d.z * d.z);
     float x = d.x, y = d.y, z = d.z;
-    float3 res = SH_C0 * vload3(0, sh);
+    float3 res = SH_C0 * LD3(0, sh);
 #if SH_DEGREE > 0
-    res += -SH_C1 * y * vload3(1, sh) + SH_C1 * z * vload3(2, sh) - SH_C1 * x * vload3(3, sh);
+    res += -SH_C1 * y * LD3(1, sh) + SH_C1 * z * LD3(2, sh) - SH_C1 * x * LD3(3, sh);
 #endif
 #if SH_DEGREE > 1
     float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
-    res += C2_0 * xy * vload3(4, sh) + C2_1 * yz * vload3(5, sh)
-         + C2_2 * (2.f * zz - xx - yy) * vload3(6, sh) + C2_3 * xz * vload3(7, sh)
-         + C2_4 * (xx - yy) * vload3(8, sh);
+    res += C2_0 * xy * LD3(4, sh) + C2_1 * yz * LD3(5, sh)
+         + C2_2 * (2.f * zz - xx - yy) * LD3(6, sh) + C2_3 * xz * LD3(7, sh)
+         + C2_4 * (xx - yy) * LD3(8, sh);
 #endif
 #if SH_DEGREE > 2
-    res += C3_0 * y * (3.f * xx - yy) * vload3(9, sh) + C3_1 * xy * z * vload3(10, sh)
-         + C3_2 * y * (4.f * zz - xx - yy) * vload3(11, sh)
-         + C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * vload3(12, sh)
-         + C3_4 * x * (4.f * zz - xx - yy) * vload3(13, sh) + C3_5 * z * (xx - yy) * vload3(14, sh)
-         + C3_6 * x * (xx - 3.f * yy) * vload3(15, sh);
+    res += C3_0 * y * (3.f * xx - yy) * LD3(9, sh) + C3_1 * xy * z * LD3(10, sh)
+         + C3_2 * y * (4.f * zz - xx - yy) * LD3(11, sh)
+         + C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * LD3(12, sh)
+         + C3_4 * x * (4.f * zz - xx - yy) * LD3(13, sh) + C3_5 * z * (xx - yy) * LD3(14, sh)
+         + C3_6 * x * (xx - 3.f * yy) * LD3(15, sh);
 #endif
     res += 0.5f;
     *clamp_mask = (res.x < 0.f ? 1 : 0) | (res.y < 0.f ? 2 : 0) | (res.z < 0.f ? 4 : 0);
-    return max(res, 0.0f);
+    return (float3)(fmax2(res.x, 0.0f), fmax2(res.y, 0.0f), fmax2(res.z, 0.0f));
 }
 #endif
 
@@ -176,15 +176,15 @@ __kernel void project_fwd(
     if (i >= n) return;
     radii[i] = 0;
     tiles[i] = 0;
-    vstore2((float2)(0.f), i, means2d);
-    vstore3((float3)(0.f), i, conics);
+    ST2((float2)(0.f), i, means2d);
+    ST3((float3)(0.f), i, conics);
     depths[i] = 0.f;
 #if SH_DEGREE >= 0
-    vstore3((float3)(0.f), i, rgb);
+    ST3((float3)(0.f), i, rgb);
 #endif
 
     proj_state st;
-    float3 p = vload3(i, means);
+    float3 p = LD3(i, means);
     st.pv = view_point(p, V);
     if (!(st.pv.z > NEAR_Z)) return;           /* also rejects NaN */
 
@@ -205,11 +205,11 @@ __kernel void project_fwd(
     float2 pix = (float2)(ndc2pix(ph.x * pw, W), ndc2pix(ph.y * pw, H));
 
     float mid = 0.5f * (st.a + st.c);
-    float disc = sqrt(max(MIN_LAMBDA, mid * mid - det));
-    float radius = ceil(SIGMA_EXTENT * sqrt(max(mid + disc, mid - disc)));
-    if (!isfinite(radius) || !isfinite(pix.x) || !isfinite(pix.y) || !isfinite(con.x)
-        || !isfinite(con.y) || !isfinite(con.z)) return;
-    radius = min(radius, 1073741824.0f);        /* int range; the rect is clamped anyway */
+    float disc = sqrt(fmax2(MIN_LAMBDA, mid * mid - det));
+    float radius = ceil(SIGMA_EXTENT * sqrt(fmax2(mid + disc, mid - disc)));
+    if (!finite(radius) || !finite(pix.x) || !finite(pix.y) || !finite(con.x)
+        || !finite(con.y) || !finite(con.z)) return;
+    radius = fmin2(radius, 1073741824.0f);        /* int range; the rect is clamped anyway */
     int2 rmin, rmax;
     tile_rect(pix, radius, grid_x, grid_y, &rmin, &rmax);
     int area = (rmax.x - rmin.x) * (rmax.y - rmin.y);
@@ -217,10 +217,10 @@ __kernel void project_fwd(
 
 #if SH_DEGREE >= 0
     int cm;
-    vstore3(sh_color(i, p, (float3)(camx, camy, camz), shs, &cm), i, rgb);
+    ST3(sh_color(i, p, (float3)(camx, camy, camz), shs, &cm), i, rgb);
 #endif
-    vstore2(pix, i, means2d);
-    vstore3(con, i, conics);
+    ST2(pix, i, means2d);
+    ST3(con, i, conics);
     depths[i] = st.pv.z;
     radii[i] = (int)radius;
     tiles[i] = area;
@@ -240,7 +240,7 @@ __kernel void project_bwd(
     if (i >= n) return;
     float3 dp = (float3)(0.f);
 #if GRAD_MEANS
-    vstore3(dp, i, dmeans);
+    ST3(dp, i, dmeans);
 #endif
 #if GRAD_COV
 #if COV_MODE == 2
@@ -248,13 +248,13 @@ __kernel void project_bwd(
 #elif COV_MODE == 1
     dscales[i] = 0.f;
 #else
-    vstore3((float3)(0.f), i, dscales);
-    vstore4((float4)(0.f), i, dquats);
+    ST3((float3)(0.f), i, dscales);
+    ST4((float4)(0.f), i, dquats);
 #endif
 #endif
     if (radii[i] == 0) return;
 
-    float3 p = vload3(i, means);
+    float3 p = LD3(i, means);
     proj_state st;
     st.pv = view_point(p, V);
     float R[9];
@@ -267,7 +267,7 @@ __kernel void project_bwd(
 
     /* conic = inverse(cov2d): dL/dcov = -inv G inv, G the symmetric gradient whose
      * off-diagonal entries carry half of dL/dB each (B sits at both places). */
-    float3 gcon = vload3(i, dconic);
+    float3 gcon = LD3(i, dconic);
     float gA = gcon.x, gB = 0.5f * gcon.y, gC = gcon.z;
     float m00 = A * gA + B * gB, m01 = A * gB + B * gC;
     float m10 = B * gA + C * gB, m11 = B * gB + C * gC;
@@ -311,7 +311,7 @@ __kernel void project_bwd(
                          p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
                          p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
     float pw = 1.f / (ph.w + W_EPS);
-    float2 gpix = vload2(i, dmean2d);
+    float2 gpix = LD2(i, dmean2d);
     float gx = gpix.x * 0.5f * (float)W, gy = gpix.y * 0.5f * (float)H;
     float ghx = gx * pw, ghy = gy * pw;
     float ghw = -(gx * ph.x + gy * ph.y) * pw * pw;
@@ -326,7 +326,7 @@ __kernel void project_bwd(
         int cm;
         float3 cam = (float3)(camx, camy, camz);
         sh_color(i, p, cam, shs, &cm);
-        float3 g = vload3(i, drgb);
+        float3 g = LD3(i, drgb);
         g.x = (cm & 1) ? 0.f : g.x;
         g.y = (cm & 2) ? 0.f : g.y;
         g.z = (cm & 4) ? 0.f : g.z;
@@ -339,16 +339,16 @@ __kernel void project_bwd(
         b[0] = SH_C0;
 #if SH_DEGREE > 0
         b[1] = -SH_C1 * y; b[2] = SH_C1 * z; b[3] = -SH_C1 * x;
-        ddx += -SH_C1 * vload3(3, sh);
-        ddy += -SH_C1 * vload3(1, sh);
-        ddz += SH_C1 * vload3(2, sh);
+        ddx += -SH_C1 * LD3(3, sh);
+        ddy += -SH_C1 * LD3(1, sh);
+        ddz += SH_C1 * LD3(2, sh);
 #endif
 #if SH_DEGREE > 1
         float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
         b[4] = C2_0 * xy; b[5] = C2_1 * yz; b[6] = C2_2 * (2.f * zz - xx - yy);
         b[7] = C2_3 * xz; b[8] = C2_4 * (xx - yy);
-        float3 s4 = vload3(4, sh), s5 = vload3(5, sh), s6 = vload3(6, sh), s7 = vload3(7, sh),
-               s8 = vload3(8, sh);
+        float3 s4 = LD3(4, sh), s5 = LD3(5, sh), s6 = LD3(6, sh), s7 = LD3(7, sh),
+               s8 = LD3(8, sh);
         ddx += C2_0 * y * s4 - C2_2 * 2.f * x * s6 + C2_3 * z * s7 + C2_4 * 2.f * x * s8;
         ddy += C2_0 * x * s4 + C2_1 * z * s5 - C2_2 * 2.f * y * s6 - C2_4 * 2.f * y * s8;
         ddz += C2_1 * y * s5 + C2_2 * 4.f * z * s6 + C2_3 * x * s7;
@@ -358,9 +358,9 @@ __kernel void project_bwd(
         b[11] = C3_2 * y * (4.f * zz - xx - yy); b[12] = C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy);
         b[13] = C3_4 * x * (4.f * zz - xx - yy); b[14] = C3_5 * z * (xx - yy);
         b[15] = C3_6 * x * (xx - 3.f * yy);
-        float3 s9 = vload3(9, sh), s10 = vload3(10, sh), s11 = vload3(11, sh),
-               s12 = vload3(12, sh), s13 = vload3(13, sh), s14 = vload3(14, sh),
-               s15 = vload3(15, sh);
+        float3 s9 = LD3(9, sh), s10 = LD3(10, sh), s11 = LD3(11, sh),
+               s12 = LD3(12, sh), s13 = LD3(13, sh), s14 = LD3(14, sh),
+               s15 = LD3(15, sh);
         ddx += C3_0 * 6.f * xy * s9 + C3_1 * yz * s10 - C3_2 * 2.f * xy * s11
              - C3_3 * 6.f * xz * s12 + C3_4 * (4.f * zz - 3.f * xx - yy) * s13
              + C3_5 * 2.f * xz * s14 + C3_6 * 3.f * (xx - yy) * s15;
@@ -372,7 +372,7 @@ __kernel void project_bwd(
              + C3_5 * (xx - yy) * s14;
 #endif
 #if GRAD_SH
-        for (int k = 0; k < (SH_DEGREE + 1) * (SH_DEGREE + 1); ++k) vstore3(b[k] * g, k, dsh);
+        for (int k = 0; k < (SH_DEGREE + 1) * (SH_DEGREE + 1); ++k) ST3(b[k] * g, k, dsh);
 #endif
         /* direction = normalize(p - cam): dL/dv = (dL/dd - d (d . dL/dd)) / |v| */
         float3 gd = (float3)(dot(ddx, g), dot(ddy, g), dot(ddz, g));
@@ -381,7 +381,7 @@ __kernel void project_bwd(
     }
 #endif
 #if GRAD_MEANS
-    vstore3(dp, i, dmeans);
+    ST3(dp, i, dmeans);
 #endif
 
 #if GRAD_COV
@@ -420,8 +420,8 @@ __kernel void project_bwd(
         }
         for (int r = 0; r < 3; ++r)
             for (int c = 0; c < 3; ++c) dR[r * 3 + c] = dM[r * 3 + c] * sv[c];
-        vstore3(dsc * mod, i, dscales);
-        float4 q = vload4(i, quats);
+        ST3(dsc * mod, i, dscales);
+        float4 q = LD4(i, quats);
         float qr = q.x, qx = q.y, qy = q.z, qz = q.w;
         float4 dq;
         dq.x = 2.f * (-qz * dR[1] + qy * dR[2] + qz * dR[3] - qx * dR[5] - qy * dR[6] + qx * dR[7]);
@@ -431,7 +431,7 @@ __kernel void project_bwd(
                       - qr * dR[6] + qz * dR[7] - 2.f * qy * dR[8]);
         dq.w = 2.f * (-2.f * qz * dR[0] - qr * dR[1] + qx * dR[2] + qr * dR[3] - 2.f * qz * dR[4]
                       + qy * dR[5] + qx * dR[6] + qy * dR[7]);
-        vstore4(dq, i, dquats);
+        ST4(dq, i, dquats);
     }
 #endif
 #endif

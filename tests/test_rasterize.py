@@ -233,7 +233,7 @@ def test_gsplat_style_rasterization_two_cameras():
     (colors.sum() + alphas.sum()).backward()
     assert means.grad.abs().sum() > 0
     # alpha is 1 - final transmittance, in [0, 1], and 0 where nothing is drawn
-    assert float(alphas.min()) >= 0 and float(alphas.max()) <= 1
+    assert float(alphas.detach().min()) >= 0 and float(alphas.detach().max()) <= 1
 
 
 def test_backend_switch(monkeypatch):

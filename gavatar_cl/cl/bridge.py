@@ -89,7 +89,16 @@ class Transfer:
         return self._wrap(t, write=True)
 
     def launch(self, stage: str, kernel: cl.Kernel, gsize, lsize, *args) -> cl.Event:
-        """Enqueue ``kernel``; the event is noted for ``timing.record`` under ``stage``."""
+        """Enqueue ``kernel``; the event is noted for ``timing.record`` under ``stage``.
+
+        On first use the scalar argument types are declared from the numpy scalars given:
+        pyopencl then packs them directly instead of inspecting each (~20 us a launch).
+        """
+        if not getattr(kernel, "_gavatar_typed", False):
+            if not any(isinstance(a, int | float) for a in args):
+                kernel.set_scalar_arg_dtypes(
+                    [a.dtype if isinstance(a, np.generic) else None for a in args])
+            kernel._gavatar_typed = True
         ev = kernel(self.rt.queue, tuple(int(g) for g in gsize),
                     None if lsize is None else tuple(int(v) for v in lsize), *args)
         timing.note(stage, ev)

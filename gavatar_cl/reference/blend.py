@@ -120,5 +120,10 @@ def _blend(means2d, conics, opacities, colors, bg, binning, settings, band_rel):
         nc_t = nc_t.index_put((r, c), torch.cat(vals_n).reshape(-1))
     if band_rel is not None:
         return nc_t[:H, :W] > 0, gauss_band
+    if not rows:
+        # no splat anywhere: the image is the background, yet it must stay a function of
+        # the inputs (zero gradients), as the OpenCL op's output is
+        link = sum(t.sum() * 0 for t in (means2d, conics, colors, bg) if t.requires_grad)
+        color_t = color_t + link
     image = color_t[:H, :W].permute(2, 0, 1).contiguous()
     return image, T_t[:H, :W].contiguous(), nc_t[:H, :W].contiguous()

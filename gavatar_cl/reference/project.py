@@ -64,7 +64,39 @@ def sh_to_rgb(shs: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tenso
 
 
 def project(means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
-    """See gavatar_cl.ops.project.project: same inputs, outputs and rules."""
+    """See gavatar_cl.ops.project.project: same inputs, outputs and rules.
+
+    Two passes: the first (no gradients) decides which Gaussians survive; the second runs on
+    inputs whose culled rows are replaced by harmless stand-ins. A culled row may overflow
+    or divide by zero, and torch.where does not stop a NaN from its masked branch reaching
+    the gradient (0 * inf); stand-ins do.
+    """
+    with torch.no_grad():
+        first = _project(means3d, scales, rotations, cov3d, shs, settings)
+    ok = first[3] > 0
+    if bool(ok.all()):
+        return _project(means3d, scales, rotations, cov3d, shs, settings)
+    keep = ok[:, None]
+    V = settings.viewmatrix.to(means3d)
+    # one unit in front of the camera: p_view = p @ V3 + t = (0, 0, 1)
+    ahead = torch.linalg.solve(V[:3, :3].T, torch.tensor([0.0, 0.0, 1.0]).to(V) - V[3, :3])
+    means3d = torch.where(keep, means3d, ahead)
+    if scales is not None:
+        scales = torch.where(keep, scales, torch.full_like(scales, 1e-2))
+    if rotations is not None:
+        rotations = torch.where(keep, rotations, torch.tensor([1.0, 0, 0, 0]).to(rotations))
+    if cov3d is not None:
+        cov3d = torch.where(keep, cov3d, torch.tensor([1e-4, 0, 0, 1e-4, 0, 1e-4]).to(cov3d))
+    if shs is not None:
+        shs = torch.where(keep[:, :, None], shs, torch.zeros_like(shs))
+    m2d, con, depth, _, _, rgb = _project(means3d, scales, rotations, cov3d, shs, settings)
+    z = torch.zeros_like
+    rgb = torch.where(keep, rgb, z(rgb)) if rgb.numel() else rgb
+    return (torch.where(keep, m2d, z(m2d)), torch.where(keep, con, z(con)),
+            torch.where(ok, depth, z(depth)), first[3], first[4], rgb)
+
+
+def _project(means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
     dt, dev = means3d.dtype, means3d.device
     W, H = settings.image_width, settings.image_height
     V = settings.viewmatrix.to(dt).to(dev)
