@@ -157,6 +157,8 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
             int16 cand = cols & live[r];
             if (!any16(cand)) continue;
             float dy = my - (float)(py0 + r);
+            cand &= splat_row_lanes(rec, dy, x0);
+            if (!any16(cand)) continue;
             float16 dx, G;
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
             int16 use = cand & (alpha > 0.0f);

@@ -217,6 +217,21 @@ inline int16 splat_cols16(__global const float *rec, int x0)
     return (x >= rec[R_XLO]) & (x <= rec[R_XHI]);
 }
 
+/* Lanes the splat may reach on the row at offset dy = my - row (splat_row_cols' span as a
+ * lane mask): the exact ellipse, so the vector alpha runs only where it can matter. */
+inline int16 splat_row_lanes(__global const float *rec, float dy, int x0)
+{
+    float inva = rec[R_INVA];
+    if (inva == 0.0f) return (int16)(-1);
+    float disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
+    if (disc < 0.0f) return (int16)(0);
+    float hw = sqrt(disc) * inva;
+    float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
+    float lo = floor(cx - hw) - 1.0f, hi = ceil(cx + hw) + 1.0f;
+    if (is_nan(lo) || is_nan(hi)) return (int16)(-1);
+    return (LANES >= lo) & (LANES <= hi);
+}
+
 /* alpha over a row (0 where skipped: power > 0 or alpha < 1/255); *g gets exp(power). */
 inline float16 splat_alpha16(float3 con, float opacity, float mx, int x0, float dy,
                              float16 *dx, float16 *g)
