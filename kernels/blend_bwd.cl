@@ -8,7 +8,7 @@
  *   fixed order and stores it in the splat's intersection slot. (With ROWS = TILE there is
  *   one item: it stores its sums directly.) No atomics: identical inputs give
  *   bitwise-identical gradients.
- *   in : recs[n,REC], gid, ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
+ *   in : srecs[m,REC], ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
  *        dL/dimage[3,H,W], dL/dfinal_T[H,W], slots[m]
  *   out: grads[m, 9] per intersection slot: dmean2d(2) dconic(3) dopacity dcolor(3)
  *        (zero-filled by the host; slots of splats no pixel used stay zero).
@@ -44,7 +44,8 @@ inline void store_grad(__global float *dst, const float *s)
 }
 
 __kernel void blend_bwd(const int W, const int H, const int grid_x,
-                        __global const float *recs, __global const int *gid, __global const int *ranges, const float bg_r,
+                        __global const float *recs, __global const int *ranges,
+                        const float bg_r,
                         const float bg_g, const float bg_b, __global const float *final_T,
                         __global const int *n_contrib, __global const float *dimage,
                         __global const float *dfinal_T,
@@ -108,7 +109,7 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
             int k = kb - 1 - b;                 /* position in the tile's list */
             float gsum[NG];
             for (int q = 0; q < NG; ++q) gsum[q] = 0.f;
-            __global const float *rec = recs + (size_t)gid[start + k] * REC;
+            __global const float *rec = recs + (size_t)(start + k) * REC;
             int r0, r1;
             if (k < my_last && splat_rows(rec, py0, nrows, &r0, &r1)) {
                 uint cols = splat_cols(rec, x0, ncols);
@@ -196,7 +197,7 @@ __kernel void reduce_slots(const int n, __global const int *slot_offset,
  * rows, then summed over the lanes in a fixed order (hsum16) into its slot. Same inputs,
  * outputs and variants as blend_bwd (ROWS does not apply). */
 __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
-                            __global const float *recs, __global const int *gid,
+                            __global const float *recs,
                             __global const int *ranges, const float bg_r, const float bg_g,
                             const float bg_b, __global const float *final_T,
                             __global const int *n_contrib, __global const float *dimage,
@@ -240,7 +241,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
     }
 
     for (int k = tile_last - 1; k >= 0; --k) {
-        __global const float *rec = recs + (size_t)gid[start + k] * REC;
+        __global const float *rec = recs + (size_t)(start + k) * REC;
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
         int16 cols = splat_cols16(rec, x0);

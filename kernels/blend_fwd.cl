@@ -2,7 +2,9 @@
  *
  * pack_splats   one work-item per Gaussian: recs[n,REC] (common.h), each splat's mean, conic,
  *   opacity, colour and reach (the rows and the bound inside which it can reach alpha >=
- *   1/255) in one record. Shared with blend_bwd.
+ *   1/255) in one record.
+ * gather_recs   one work-item per sorted intersection: srecs[m,REC] = recs[gid[m]], so a
+ *   tile's walk reads its splats in memory order. Shared with blend_bwd.
  * blend_fwd     global (TILE / ROWS, num_tiles), local (TILE / ROWS, 1): one work-group per
  *   tile, each work-item owns ROWS consecutive rows of it (ROWS = TILE on CPUs: one item
  *   per tile walks the list once; ROWS = 1 on GPUs: sixteen items). No barriers. An item
@@ -10,9 +12,8 @@
  *   the splat can reach: splat order instead of pixel order, so the work follows the
  *   pixels each splat covers. The per-pixel rules are graphdeco's exactly (common.h:
  *   splat_alpha, the T_MIN stop without blending).
- *   in : recs[n,REC] (from pack_splats: means2d, conics, opacities -- or the FIXED_OPACITY
- *        scalar -- and colors), gid[m] (Gaussian of each sorted intersection),
- *        ranges[num_tiles,2], bg
+ *   in : srecs[m,REC] (gather_recs of pack_splats' records: means2d, conics, opacities --
+ *        or the FIXED_OPACITY scalar -- and colors), ranges[num_tiles,2], bg
  *   out: image[3,H,W] (C + T bg), final_T[H,W], n_contrib[H,W] (1 + the position in the
  *        tile's list of the last splat blended; 0 if none) -- the backward's starting points.
  */
@@ -47,8 +48,18 @@ __kernel void pack_splats(const int n, __global const float *means2d,
     for (int q = 0; q < REC; ++q) recs[(size_t)g * REC + q] = rec[q];
 }
 
+/* One record per sorted intersection, so a tile's walk reads memory in order. */
+__kernel void gather_recs(const int m, __global const int *gid, __global const float *recs,
+                          __global float *out)
+{
+    int j = get_global_id(0);
+    if (j >= m) return;
+    __global const float16 *src = (__global const float16 *)recs;
+    ((__global float16 *)out)[j] = src[gid[j]];
+}
+
 __kernel void blend_fwd(const int W, const int H, const int grid_x,
-                        __global const float *recs, __global const int *gid,
+                        __global const float *recs,
                         __global const int *ranges, const float bg_r, const float bg_g,
                         const float bg_b, __global float *image, __global float *final_T,
                         __global int *n_contrib)
@@ -72,7 +83,7 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
     for (int r = 0; r < ROWS; ++r) live[r] = r < nrows ? row_full : 0u;
 
     for (int j = start; j < end && rows_left > 0; ++j) {
-        __global const float *rec = recs + (size_t)gid[j] * REC;
+        __global const float *rec = recs + (size_t)j * REC;
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
         uint cols = splat_cols(rec, x0, ncols);
@@ -121,7 +132,7 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
  * 16-wide vector operations instead of a scalar loop over columns. Same rules, inputs and
  * outputs as blend_fwd. */
 __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
-                            __global const float *recs, __global const int *gid,
+                            __global const float *recs,
                             __global const int *ranges, const float bg_r, const float bg_g,
                             const float bg_b, __global float *image, __global float *final_T,
                             __global int *n_contrib)
@@ -145,7 +156,7 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
     }
 
     for (int j = start; j < end && rows_left > 0; ++j) {
-        __global const float *rec = recs + (size_t)gid[j] * REC;
+        __global const float *rec = recs + (size_t)j * REC;
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
         int16 cols = splat_cols16(rec, x0);

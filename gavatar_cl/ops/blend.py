@@ -54,11 +54,21 @@ def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, recs: torch.T
     return buf
 
 
+def _gather(tr: Transfer, recs_buf, binning):
+    """Per-intersection records in sorted order (blend_fwd.cl: gather_recs)."""
+    m = binning.num_intersections
+    out = tr.rt.alloc(4 * REC * m)
+    if m:
+        tr.launch("blend", tr.rt.kernel("blend_fwd", "gather_recs"), (m,), None, i32(m),
+                  tr.input(binning.gid), recs_buf, out)
+    return out
+
+
 def _common_args(tr: Transfer, recs_buf, bg, binning, s):
     gx, _ = s.grid
     bg = bg.detach().to(torch.float64).tolist()
-    return [i32(s.image_width), i32(s.image_height), i32(gx), recs_buf,
-            tr.input(binning.gid), tr.input(binning.ranges), f32(bg[0]), f32(bg[1]),
+    return [i32(s.image_width), i32(s.image_height), i32(gx), _gather(tr, recs_buf, binning),
+            tr.input(binning.ranges), f32(bg[0]), f32(bg[1]),
             f32(bg[2])]
 
 
