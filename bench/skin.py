@@ -13,12 +13,9 @@ OpenCL result against a float64 reference; writes the same as JSON, atomically.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -27,6 +24,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_json  # noqa: E402
 
 from gavatar_cl.cl.device import get_runtime  # noqa: E402
 from gavatar_cl.ops.lbs import lbs  # noqa: E402
@@ -84,19 +84,6 @@ def timed(fn, repeats: int, warmup: int) -> list[float]:
 def max_err(a, b) -> float:
     return max(float((x.detach().double() - y.detach().double()).abs().max())
                for x, y in zip(a, b, strict=True))
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -181,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
         "speedup_forward_backward": speed_fb,
         "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    write_json_atomic(args.json, data)
+    write_json(args.json, data)
     print(f"wrote {args.json}")
     return data
 

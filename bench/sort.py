@@ -17,11 +17,8 @@ fresh outputs costs: on this VM first-touch page faults are a large part of a so
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +29,9 @@ try:
     import gavatar_cl  # noqa: F401
 except ImportError:  # run as `python bench/sort.py` from a source checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import write_json  # noqa: E402
 
 from gavatar_cl.cl.bridge import Transfer
 from gavatar_cl.cl.device import get_runtime
@@ -180,20 +180,6 @@ def bench(n: int, bits: int, repeat: int) -> dict:
         "repeat": repeat,
         "results": results,
     }
-
-
-def write_json(path: Path, data: dict) -> None:
-    """Write ``data`` so that readers never see a half-written file (tmp file + replace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:
