@@ -95,8 +95,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rotations", action="store_true", help="also carry quaternions")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="~10 s run: fewer repeats")
-    ap.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "skin.json")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="default bench/results/skin.json, skin_quick.json with --quick")
     args = ap.parse_args(argv)
+    if args.json is None:  # a quick run must not overwrite the real results
+        args.json = ROOT / "bench" / "results" / ("skin_quick.json" if args.quick
+                                                  else "skin.json")
     repeats, warmup = (3, 1) if args.quick else (args.repeats, 2)
 
     rt = get_runtime()

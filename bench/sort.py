@@ -187,11 +187,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=1 << 20, help="pairs to sort (default 2**20)")
     p.add_argument("--bits", type=int, default=42, help="bits used by the keys (1..64)")
     p.add_argument("--repeat", type=int, default=11, help="timed runs, median reported")
-    p.add_argument("--json", type=Path, default=DEFAULT_JSON, help="where to write results")
+    p.add_argument("--json", type=Path, default=None,
+                   help="where to write results (default bench/results/sort.json, "
+                   "sort_quick.json with --quick)")
     p.add_argument("--quick", action="store_true", help="tiny run (n=10000, 3 repeats)")
     args = p.parse_args(argv)
     if args.quick:
         args.n, args.repeat = 10_000, 3
+    if args.json is None:  # a quick run must not overwrite the real results
+        args.json = DEFAULT_JSON.with_name("sort_quick.json") if args.quick else DEFAULT_JSON
     if not 1 <= args.bits <= 64:
         p.error("--bits must be in 1..64")
     if args.n < 1 or args.repeat < 1:
