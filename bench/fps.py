@@ -140,17 +140,24 @@ def _spawn(scene, backend, args) -> dict:
 
 def _table(results: list[dict]) -> str:
     rows = [f"{'scene':8} {'backend':7} {'fwd FPS':>8} {'f+b FPS':>8} {'project':>8} "
-            f"{'bin+sort':>8} {'blend':>8} {'backward':>9} {'peak MB':>8} {'PSNR dB':>8} "
-            f"{'max abs':>9}"]
+            f"{'bin+sort':>8} {'(sort)':>7} {'blend':>8} {'backward':>9} {'peak MB':>8} "
+            f"{'PSNR dB':>8} {'max abs':>9}"]
     for r in results:
         f, fb = r["forward"], r["forward_backward"]
         e = r["error_vs_float64_reference"]
         rows.append(
             f"{r['scene']:8} {r['backend']:7} {f['fps']:8.2f} {fb['fps']:8.2f} "
-            f"{f['ms']['project']:8.1f} {f['ms']['bin+sort']:8.1f} {f['ms']['blend']:8.1f} "
-            f"{fb['ms']['backward']:9.1f} {r['peak_rss_mb']:8.0f} {e['psnr_db']:8.1f} "
-            f"{e['max_abs']:9.2e}")
-    return "\n".join(rows)
+            f"{f['ms']['project']:8.1f} {f['ms']['bin+sort']:8.1f} {sort_ms(r):>7} "
+            f"{f['ms']['blend']:8.1f} {fb['ms']['backward']:9.1f} {r['peak_rss_mb']:8.0f} "
+            f"{e['psnr_db']:8.1f} {e['max_abs']:9.2e}")
+    return "\n".join(rows) + "\n(ms, wall time per stage; (sort): the sort kernels' share of " \
+        "bin+sort, from OpenCL profiling events)"
+
+
+def sort_ms(r: dict) -> str:
+    """The sort kernels' time inside bin+sort (OpenCL only: profiling events)."""
+    k = r["forward"].get("kernel_ms", {})
+    return f"{k['sort']:.1f}" if "sort" in k else "-"
 
 
 def main(argv=None) -> int:

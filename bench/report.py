@@ -24,15 +24,19 @@ def fps_section(d: dict) -> list[str]:
     out = [f"`{d['command']}` ({env['date'][:10]}, {env['opencl_device'].split(' (')[0]}, "
            f"torch {env['torch']}):", "",
            "| scene | backend | forward FPS | fwd+bwd FPS | project ms | bin+sort ms | "
-           "blend ms | backward ms | peak RSS MB | PSNR vs float64 | max abs |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           "(of which sort) | blend ms | backward ms | peak RSS MB | PSNR vs float64 | max abs |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in d["results"]:
         f, fb, e = r["forward"], r["forward_backward"], r["error_vs_float64_reference"]
         out.append(f"| {r['scene']} | {r['backend']} | {f['fps']:.2f} | {fb['fps']:.2f} | "
-                   f"{f['ms']['project']:.1f} | {f['ms']['bin+sort']:.1f} | "
+                   f"{f['ms']['project']:.1f} | {f['ms']['bin+sort']:.1f} | {sort_ms(r)} | "
                    f"{f['ms']['blend']:.1f} | {fb['ms']['backward']:.1f} | "
                    f"{r['peak_rss_mb']:.0f} | {e['psnr_db']:.1f} dB | {e['max_abs']:.1e} |")
-    out.append("")
+    out += ["", "Stage times are wall times per stage call; \"of which sort\" is the sort "
+            "kernels' share of bin+sort (OpenCL profiling events). PSNR and max abs compare "
+            "each float32 backend with the float64 reference; the few large differences are "
+            "pixels where float32 rounding flips a discontinuity (two splats' depth order, "
+            "the 1/255 cut), which both float32 backends show alike.", ""]
     for scene, s in d["summary"].items():
         ocl = next(r for r in d["results"] if r["scene"] == scene and r["backend"] == "opencl")
         out.append(f"- {scene}: OpenCL is {s['fwd_speedup_opencl_vs_torch']:.1f}x the "
@@ -40,6 +44,11 @@ def fps_section(d: dict) -> list[str]:
                    f"forward+backward; forward {ocl['forward']['fps']:.1f} FPS against the "
                    f"paper's {d['paper_fps']:.0f} FPS (RTX 3090, whole avatar animation).")
     return out
+
+
+def sort_ms(r: dict) -> str:
+    k = r["forward"].get("kernel_ms", {})
+    return f"{k['sort']:.1f}" if "sort" in k else "-"
 
 
 def sort_section(d: dict) -> list[str]:
