@@ -110,6 +110,8 @@ def worker(scene_name: str, backend: str, size: int, n: int, repeat: int) -> dic
             "runs": reps,
         }
     res["num_intersections"] = m
+    if backend == "opencl":
+        res["binning_ms_by_sort_mode"] = _binning_modes(scene, settings, repeat)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["rss_growth_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 1024
     ref = _reference_image(scene, settings)
@@ -119,6 +121,29 @@ def worker(scene_name: str, backend: str, size: int, n: int, repeat: int) -> dic
         "max_abs": float(err.max()),
         "psnr_db": float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)}
     return res
+
+
+def _binning_modes(scene, settings, repeat) -> dict:
+    """bin+sort wall time with Brush-style depth-first 32-bit keys against graphdeco's 64-bit
+    tile|depth keys, interleaved so the machine's noise hits both alike."""
+    import dataclasses
+
+    from gavatar_cl.ops.bin import bin_gaussians
+    from gavatar_cl.ops.project import project
+
+    sc = _inputs(scene, torch.float32, False)
+    m2d, _, depth, radii, tiles, _ = project(sc["means3D"], sc["scales"], sc["rotations"],
+                                             sc["cov3D_precomp"], sc["shs"], settings)
+    modes = {mode: dataclasses.replace(settings, sort_mode=mode)
+             for mode in ("depth_first", "key64")}
+    times = {mode: [] for mode in modes}
+    for i in range(repeat + 1):
+        for mode, s in modes.items():
+            t0 = time.perf_counter()
+            bin_gaussians(m2d, radii, depth, tiles, s)
+            if i:
+                times[mode].append(time.perf_counter() - t0)
+    return {mode: 1e3 * median(v) for mode, v in times.items()}
 
 
 def _reference_image(scene, settings):
@@ -205,6 +230,9 @@ def main(argv=None) -> int:
             fps = by["opencl"]["forward"]["fps"]
             print(f"{scene}: OpenCL forward {fps:.1f} FPS vs the paper's {PAPER_FPS:.0f} FPS "
                   f"(RTX 3090, animation): {fps / PAPER_FPS:.2f}x")
+            b = by["opencl"]["binning_ms_by_sort_mode"]
+            print(f"{scene}: bin+sort {b['depth_first']:.1f} ms with depth-first 32-bit keys, "
+                  f"{b['key64']:.1f} ms with 64-bit tile|depth keys")
     out = write_json(args.json, {"benchmark": "fps", "command": " ".join(
         ["python", "bench/fps.py"] + (argv if argv is not None else sys.argv[1:])),
         "environment": env, "paper_fps": PAPER_FPS, "results": results, "summary": summary})

@@ -43,6 +43,11 @@ def fps_section(d: dict) -> list[str]:
                    f"reference forward and {s['fwd_bwd_speedup_opencl_vs_torch']:.1f}x "
                    f"forward+backward; forward {ocl['forward']['fps']:.1f} FPS against the "
                    f"paper's {d['paper_fps']:.0f} FPS (RTX 3090, whole avatar animation).")
+        b = ocl.get("binning_ms_by_sort_mode")
+        if b:
+            out.append(f"- {scene}: bin+sort takes {b['depth_first']:.1f} ms with the default "
+                       f"depth-first 32-bit keys, {b['key64']:.1f} ms with graphdeco's 64-bit "
+                       "tile|depth keys (`sort_mode=\"key64\"`).")
     return out
 
 

@@ -232,13 +232,38 @@ inline int16 splat_row_lanes(__global const float *rec, float dy, int x0)
     return (LANES >= lo) & (LANES <= hi);
 }
 
+/* exp over 16 lanes, inline (Cephes' expf: Cody-Waite reduction by ln 2, a degree-6
+ * polynomial, scaling by 2^n through the exponent bits; about 1 ulp). The library exp is an
+ * out-of-line call on some CPU runtimes, and a call makes every live vector register be
+ * saved and restored around it, in the blend's innermost loop. Inputs below -87 (results
+ * below 1.6e-38, far under the 1/255 cut) are clamped. Both blend passes use this one
+ * function, so they agree bit for bit. */
+inline float16 exp16(float16 x)
+{
+    const float16 magic = (float16)(12582912.0f);          /* 1.5 * 2^23: round to int */
+    x = sel16(x, (float16)(-87.0f), x < -87.0f);
+    float16 nm = x * 1.44269504088896341f + magic;
+    float16 n = nm - magic;
+    float16 r = x - n * 0.693359375f;
+    r = r - n * -2.12194440e-4f;
+    float16 p = (float16)(1.9875691500e-4f);
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    p = p * (r * r) + r + 1.0f;
+    int16 e = (as_int16(nm) - as_int16(magic)) + 127;
+    return p * as_float16(e << 23);
+}
+
 /* alpha over a row (0 where skipped: power > 0 or alpha < 1/255); *g gets exp(power). */
 inline float16 splat_alpha16(float3 con, float opacity, float mx, int x0, float dy,
                              float16 *dx, float16 *g)
 {
     *dx = (mx - (float)x0) - LANES;
     float16 power = -0.5f * (con.x * *dx * *dx + con.z * dy * dy) - con.y * *dx * dy;
-    *g = exp(power);
+    *g = exp16(power);
     float16 alpha = opacity * *g;
     alpha = sel16(alpha, (float16)(ALPHA_MAX), alpha > ALPHA_MAX);
     return sel16(alpha, (float16)(0.0f), (power > 0.0f) | (alpha < ALPHA_MIN));
