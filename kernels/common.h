@@ -33,6 +33,22 @@
  * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
 #pragma OPENCL FP_CONTRACT OFF
 
+/* Inlining: the per-Gaussian helpers are large, and an out-of-line call blocks the
+ * runtime's vectorisation across work-items. */
+#define INLINE inline __attribute__((always_inline))
+
+/* sqrt/floor/ceil as compiler builtins (one instruction each) where the host knows the
+ * compiler takes them (PoCL's clang: -DCLANG_BUILTINS=1); elsewhere the OpenCL builtins. */
+#if CLANG_BUILTINS
+#define F_SQRT(x) __builtin_sqrtf(x)
+#define F_FLOOR(x) __builtin_floorf(x)
+#define F_CEIL(x) __builtin_ceilf(x)
+#else
+#define F_SQRT(x) sqrt(x)
+#define F_FLOOR(x) floor(x)
+#define F_CEIL(x) ceil(x)
+#endif
+
 /* Plain-C forms of min/max/clamp/select/any/isfinite/vload/vstore for the hot loops: some OpenCL CPU runtimes
  * (PoCL's distro builds) call their builtins out of line, which costs more than the
  * arithmetic around them. The semantics are the builtins' for non-NaN inputs. */
@@ -136,10 +152,10 @@ inline void splat_reach(float3 con, float opacity, float mx, float my, float *re
     rec[R_YLO] = -INFINITY; rec[R_YHI] = INFINITY;
     rec[R_XLO] = -INFINITY; rec[R_XHI] = INFINITY;
     if (!(con.x > 0.0f) || !(det > 0.0f)) return;
-    /* the ellipse q <= t spans |dy| <= sqrt(a t / det) and |dx| <= sqrt(c t / det) */
-    float hy = sqrt(con.x * t / det), hx = sqrt(con.z * t / det);
-    float ylo = floor(my - hy) - 1.0f, yhi = ceil(my + hy) + 1.0f;
-    float xlo = floor(mx - hx) - 1.0f, xhi = ceil(mx + hx) + 1.0f;
+    /* the ellipse q <= t spans |dy| <= F_SQRT(a t / det) and |dx| <= F_SQRT(c t / det) */
+    float hy = F_SQRT(con.x * t / det), hx = F_SQRT(con.z * t / det);
+    float ylo = F_FLOOR(my - hy) - 1.0f, yhi = F_CEIL(my + hy) + 1.0f;
+    float xlo = F_FLOOR(mx - hx) - 1.0f, xhi = F_CEIL(mx + hx) + 1.0f;
     if (is_nan(ylo) || is_nan(yhi) || is_nan(xlo) || is_nan(xhi) || !finite(1.0f / con.x))
         return;
     rec[R_YLO] = ylo; rec[R_YHI] = yhi; rec[R_XLO] = xlo; rec[R_XHI] = xhi;
@@ -161,7 +177,7 @@ inline uint splat_cols(__global const float *rec, int x0, int ncols)
 }
 
 /* Columns (bits, as splat_cols) of the row at offset dy = my - row that the splat may reach.
- * For fixed dy, a dx^2 + 2 b dy dx + c dy^2 <= t  <=>  |dx + b dy / a| <= sqrt(a t - det
+ * For fixed dy, a dx^2 + 2 b dy dx + c dy^2 <= t  <=>  |dx + b dy / a| <= F_SQRT(a t - det
  * dy^2) / a, and the pixel column is mx - dx. */
 inline uint splat_row_cols(__global const float *rec, float dy, int x0, int ncols)
 {
@@ -169,9 +185,9 @@ inline uint splat_row_cols(__global const float *rec, float dy, int x0, int ncol
     if (inva == 0.0f) return col_bits(0, ncols - 1);
     float disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
     if (disc < 0.0f) return 0u;
-    float hw = sqrt(disc) * inva;
+    float hw = F_SQRT(disc) * inva;
     float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
-    float fl = floor(cx - hw) - 1.0f, fh = ceil(cx + hw) + 1.0f;
+    float fl = F_FLOOR(cx - hw) - 1.0f, fh = F_CEIL(cx + hw) + 1.0f;
     if (is_nan(fl) || is_nan(fh)) return col_bits(0, ncols - 1);
     return col_bits(imax((int)fclamp(fl, -1.0f, (float)ncols), 0),
                     imin((int)fclamp(fh, -1.0f, (float)ncols), ncols - 1));
@@ -225,9 +241,9 @@ inline int16 splat_row_lanes(__global const float *rec, float dy, int x0)
     if (inva == 0.0f) return (int16)(-1);
     float disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
     if (disc < 0.0f) return (int16)(0);
-    float hw = sqrt(disc) * inva;
+    float hw = F_SQRT(disc) * inva;
     float cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
-    float lo = floor(cx - hw) - 1.0f, hi = ceil(cx + hw) + 1.0f;
+    float lo = F_FLOOR(cx - hw) - 1.0f, hi = F_CEIL(cx + hw) + 1.0f;
     if (is_nan(lo) || is_nan(hi)) return (int16)(-1);
     return (LANES >= lo) & (LANES <= hi);
 }

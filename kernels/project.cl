@@ -43,14 +43,14 @@
 
 typedef struct { float m[6]; } sym3;   /* xx xy xz yy yz zz */
 
-inline float s3(const sym3 *s, int i, int j)
+INLINE float s3(const sym3 *s, int i, int j)
 {
     const int idx[9] = {0, 1, 2, 1, 3, 4, 2, 4, 5};
     return s->m[idx[i * 3 + j]];
 }
 
 /* Standard rotation matrix of an unnormalised quaternion (w, x, y, z), row-major. */
-inline void quat_to_rot(float4 q, float R[9])
+INLINE void quat_to_rot(float4 q, float R[9])
 {
     float r = q.x, x = q.y, y = q.z, z = q.w;
     R[0] = 1.f - 2.f * (y * y + z * z); R[1] = 2.f * (x * y - r * z); R[2] = 2.f * (x * z + r * y);
@@ -58,7 +58,7 @@ inline void quat_to_rot(float4 q, float R[9])
     R[6] = 2.f * (x * z - r * y); R[7] = 2.f * (y * z + r * x); R[8] = 1.f - 2.f * (x * x + y * y);
 }
 
-inline sym3 cov3d_of(int i, __global const float *scales, __global const float *quats,
+INLINE sym3 cov3d_of(int i, __global const float *scales, __global const float *quats,
                      __global const float *cov3d, float mod, float R[9], float3 *s_out)
 {
     sym3 S;
@@ -98,14 +98,14 @@ typedef struct {
     float a, b, c;      /* 2D covariance with the low-pass */
 } proj_state;
 
-inline float3 view_point(float3 p, __global const float *V)
+INLINE float3 view_point(float3 p, __global const float *V)
 {
     return (float3)(p.x * V[0] + p.y * V[4] + p.z * V[8] + V[12],
                     p.x * V[1] + p.y * V[5] + p.z * V[9] + V[13],
                     p.x * V[2] + p.y * V[6] + p.z * V[10] + V[14]);
 }
 
-inline void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, float fx, float fy,
+INLINE void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, float fx, float fy,
                      float tanfovx, float tanfovy)
 {
     float tz = st->pv.z;
@@ -134,11 +134,11 @@ inline void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, flo
 
 #if SH_DEGREE >= 0
 /* Colour from SH on the viewing direction; *clamp_mask gets bit k when channel k was < 0. */
-inline float3 sh_color(int i, float3 p, float3 cam, __global const float *shs, int *clamp_mask)
+INLINE float3 sh_color(int i, float3 p, float3 cam, __global const float *shs, int *clamp_mask)
 {
     __global const float *sh = shs + (size_t)i * SH_STRIDE * 3;
     float3 d = p - cam;
-    d = d / sqrt(d.x * d.x + d.y * d.y + d.z * d.z);
+    d = d / F_SQRT(d.x * d.x + d.y * d.y + d.z * d.z);
     float x = d.x, y = d.y, z = d.z;
     float3 res = SH_C0 * LD3(0, sh);
 #if SH_DEGREE > 0
@@ -205,8 +205,8 @@ __kernel void project_fwd(
     float2 pix = (float2)(ndc2pix(ph.x * pw, W), ndc2pix(ph.y * pw, H));
 
     float mid = 0.5f * (st.a + st.c);
-    float disc = sqrt(fmax2(MIN_LAMBDA, mid * mid - det));
-    float radius = ceil(SIGMA_EXTENT * sqrt(fmax2(mid + disc, mid - disc)));
+    float disc = F_SQRT(fmax2(MIN_LAMBDA, mid * mid - det));
+    float radius = F_CEIL(SIGMA_EXTENT * F_SQRT(fmax2(mid + disc, mid - disc)));
     if (!finite(radius) || !finite(pix.x) || !finite(pix.y) || !finite(con.x)
         || !finite(con.y) || !finite(con.z)) return;
     radius = fmin2(radius, 1073741824.0f);        /* int range; the rect is clamped anyway */
@@ -331,7 +331,7 @@ __kernel void project_bwd(
         g.y = (cm & 2) ? 0.f : g.y;
         g.z = (cm & 4) ? 0.f : g.z;
         float3 v = p - cam;
-        float len = sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
+        float len = F_SQRT(v.x * v.x + v.y * v.y + v.z * v.z);
         float3 d = v / len;
         float x = d.x, y = d.y, z = d.z;
         float3 ddx = (float3)(0.f), ddy = (float3)(0.f), ddz = (float3)(0.f);

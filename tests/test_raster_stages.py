@@ -171,3 +171,14 @@ def test_blend_matches_reference(case, rows, monkeypatch):
         scale = float(a.abs().max())
         assert scale > 0, name
         torch.testing.assert_close(b[sel], a[sel], rtol=0, atol=tol(k_max, scale), msg=name)
+
+
+@pytest.mark.parametrize("rows", ["vec", "1"])
+def test_portable_math_variant(rows, monkeypatch):
+    """Kernels built without the clang builtins (what non-PoCL compilers get) pass the same
+    stage comparisons."""
+    from gavatar_cl.cl import get_runtime
+
+    monkeypatch.setitem(get_runtime().base_defines, "CLANG_BUILTINS", 0)
+    test_project_matches_reference("aniso_sh3")
+    test_blend_matches_reference("opacity", rows, monkeypatch)

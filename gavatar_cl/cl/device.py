@@ -64,6 +64,9 @@ class Runtime:
         self.max_work_group_size = int(self.device.max_work_group_size)
         self.local_mem_size = int(self.device.local_mem_size)
         self.compute_units = int(self.device.max_compute_units)
+        # PoCL compiles with clang, which takes __builtin_sqrtf & co. (common.h)
+        self.base_defines = {"CLANG_BUILTINS": int("Portable Computing Language"
+                                                   in self.device.platform.name)}
         self._programs: dict = {}
         self._kernels: dict = {}
         self._lock = threading.Lock()
@@ -81,14 +84,15 @@ class Runtime:
     # -- programs --------------------------------------------------------------------
     def kernel(self, stage: str, name: str, defines: dict | None = None) -> cl.Kernel:
         """The kernel ``name`` of ``kernels/<stage>.cl`` built with ``-D`` ``defines``."""
-        key = (stage, name, tuple(sorted((defines or {}).items())))
+        defines = {**self.base_defines, **(defines or {})}
+        key = (stage, name, tuple(sorted(defines.items())))
         k = self._kernels.get(key)
         if k is None:
             with self._lock:
                 pkey = (stage, key[2])
                 prog = self._programs.get(pkey)
                 if prog is None:
-                    prog = _program.build(self.context, stage, defines or {})
+                    prog = _program.build(self.context, stage, defines)
                     self._programs[pkey] = prog
                 k = cl.Kernel(prog, name)
                 self._kernels[key] = k
