@@ -40,36 +40,30 @@ def _variant(rows: int) -> tuple[str, dict]:
 REC = 16  # kernels/common.h: floats per packed splat record
 
 
-def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, recs: torch.Tensor):
-    """Enqueue pack_splats into ``recs``; returns its buffer, for kernels queued after."""
-    n = means2d.shape[0]
-    buf = tr.output(recs)
-    if n:
-        rt = tr.rt
+def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning,
+          srecs: torch.Tensor):
+    """Enqueue pack_splats (one record per Gaussian, pooled scratch) and gather_recs (one per
+    sorted intersection, into ``srecs``, which the backward reuses); returns srecs' buffer."""
+    rt = tr.rt
+    n, m = means2d.shape[0], binning.num_intersections
+    out = tr.output(srecs)
+    if n and m:
+        recs = rt.alloc(4 * REC * n)
         k = rt.kernel("blend_fwd", "pack_splats", {"FIXED_OPACITY": int(fixed is not None)})
         tr.launch("blend", k, (n,), None, i32(n), tr.input(means2d.detach()),
                   tr.input(conics.detach()),
                   rt.dummy if fixed is not None else tr.input(opacities.detach()),
-                  f32(fixed or 0.0), tr.input(colors.detach()), buf)
-    return buf
-
-
-def _gather(tr: Transfer, recs_buf, binning):
-    """Per-intersection records in sorted order (blend_fwd.cl: gather_recs)."""
-    m = binning.num_intersections
-    out = tr.rt.alloc(4 * REC * m)
-    if m:
-        tr.launch("blend", tr.rt.kernel("blend_fwd", "gather_recs"), (m,), None, i32(m),
-                  tr.input(binning.gid), recs_buf, out)
+                  f32(fixed or 0.0), tr.input(colors.detach()), recs)
+        tr.launch("blend", rt.kernel("blend_fwd", "gather_recs"), (m,), None, i32(m),
+                  tr.input(binning.gid), recs, out)
     return out
 
 
-def _common_args(tr: Transfer, recs_buf, bg, binning, s):
+def _common_args(tr: Transfer, srecs_buf, bg, binning, s):
     gx, _ = s.grid
     bg = bg.detach().to(torch.float64).tolist()
-    return [i32(s.image_width), i32(s.image_height), i32(gx), _gather(tr, recs_buf, binning),
-            tr.input(binning.ranges), f32(bg[0]), f32(bg[1]),
-            f32(bg[2])]
+    return [i32(s.image_width), i32(s.image_height), i32(gx), srecs_buf,
+            tr.input(binning.ranges), f32(bg[0]), f32(bg[1]), f32(bg[2])]
 
 
 class _Blend(torch.autograd.Function):
@@ -83,26 +77,27 @@ class _Blend(torch.autograd.Function):
         final_T = torch.empty(H, W)
         n_contrib = torch.empty(H, W, dtype=torch.int32)
         n = means2d.shape[0]
-        recs = torch.empty(n, REC)
+        srecs = torch.empty(binning.num_intersections, REC)
         rows = blend_rows(rt)
         with Transfer(rt) as tr:
-            recs_buf = _pack(tr, means2d, conics, opacities, colors, fixed, recs)
+            srecs_buf = _pack(tr, means2d, conics, opacities, colors, fixed, binning, srecs)
             suffix, var = _variant(rows)
             tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd" + suffix, var),
                       *_launch_shape(rows, settings),
-                      *_common_args(tr, recs_buf, bg, binning, settings),
+                      *_common_args(tr, srecs_buf, bg, binning, settings),
                       tr.output(image), tr.output(final_T), tr.output(n_contrib))
         ctx.binning, ctx.settings, ctx.rows = binning, settings, rows
-        ctx.save_for_backward(recs, bg, final_T, n_contrib)
+        ctx.n = n
+        ctx.save_for_backward(srecs, bg, final_T, n_contrib)
         ctx.mark_non_differentiable(n_contrib)
         return image, final_T, n_contrib
 
     @staticmethod
     def backward(ctx, g_image, g_T, _gn):
-        recs, bg, final_T, n_contrib = ctx.saved_tensors
+        srecs, bg, final_T, n_contrib = ctx.saved_tensors
         need = ctx.needs_input_grad
         b, s = ctx.binning, ctx.settings
-        n, m = recs.shape[0], b.num_intersections
+        n, m = ctx.n, b.num_intersections
         fixed = s.fixed_opacity
         if g_image is None:
             g_image = host_zeros(3, s.image_height, s.image_width)
@@ -127,7 +122,7 @@ class _Blend(torch.autograd.Function):
             tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd" + suffix,
                                             {**var, **rows_var}),
                       *_launch_shape(ctx.rows, s),
-                      *_common_args(tr, tr.input(recs), bg, b, s),
+                      *_common_args(tr, tr.input(srecs), bg, b, s),
                       tr.input(final_T), tr.input(n_contrib),
                       tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),
                       tr.input(b.slots), slot_grads)
