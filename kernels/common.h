@@ -60,6 +60,7 @@ inline float16 sel16(float16 a, float16 b, int16 m)   /* m lanes -1: b, 0: a */
     return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
 }
 inline int16 seli16(int16 a, int16 b, int16 m) { return (a & ~m) | (b & m); }
+inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
 inline float fmin2(float a, float b) { return a < b ? a : b; }
 inline float fmax2(float a, float b) { return a > b ? a : b; }
 inline int finite(float x) { return x == x && x != INFINITY && x != -INFINITY; }

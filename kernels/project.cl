@@ -375,8 +375,8 @@ __kernel void project_bwd(
         for (int k = 0; k < (SH_DEGREE + 1) * (SH_DEGREE + 1); ++k) ST3(b[k] * g, k, dsh);
 #endif
         /* direction = normalize(p - cam): dL/dv = (dL/dd - d (d . dL/dd)) / |v| */
-        float3 gd = (float3)(dot(ddx, g), dot(ddy, g), dot(ddz, g));
-        float dd = dot(d, gd);
+        float3 gd = (float3)(dot3(ddx, g), dot3(ddy, g), dot3(ddz, g));
+        float dd = dot3(d, gd);
         dp += (gd - d * dd) / len;
     }
 #endif
