@@ -33,17 +33,17 @@
  * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
 #pragma OPENCL FP_CONTRACT OFF
 
-/* Inlining: the per-Gaussian helpers are large, and an out-of-line call blocks the
- * runtime's vectorisation across work-items. */
-#define INLINE inline __attribute__((always_inline))
-
-/* sqrt/floor/ceil as compiler builtins (one instruction each) where the host knows the
- * compiler takes them (PoCL's clang: -DCLANG_BUILTINS=1); elsewhere the OpenCL builtins. */
+/* Where the host knows the compiler is PoCL's clang (-DCLANG_BUILTINS=1): the large
+ * per-Gaussian helpers are always inlined (an out-of-line call blocks the runtime's
+ * vectorisation across work-items), and sqrt/floor/ceil are the compiler's one-instruction
+ * builtins. Elsewhere plain `inline` and the OpenCL builtins. */
 #if CLANG_BUILTINS
+#define INLINE inline __attribute__((always_inline))
 #define F_SQRT(x) __builtin_sqrtf(x)
 #define F_FLOOR(x) __builtin_floorf(x)
 #define F_CEIL(x) __builtin_ceilf(x)
 #else
+#define INLINE inline
 #define F_SQRT(x) sqrt(x)
 #define F_FLOOR(x) floor(x)
 #define F_CEIL(x) ceil(x)
