@@ -1,0 +1,385 @@
+"""Subject folders on disk: the layout, a validating loader, People-Snapshot compatibility.
+
+Layout
+======
+
+One folder per subject, following GaussianAvatar's per-subject layout::
+
+    SUBJECT/
+      metadata.json         body model, image size, split sizes, how the data was made
+      texture.png           (synthetic subjects) the ground-truth texture, row 0 at v = 1
+      train/                training frames
+        images/00000.png    RGB frames (any OpenCV-readable format; 8-bit)
+        masks/00000.png     foreground masks, same names (stems) and sizes as the images;
+                            grey 0 = background .. 255 = person (synthetic ones are
+                            anti-aliased coverage; binary masks are fine)
+        cam_parms.npz       intrinsic [3, 3] (OpenCV K, pixel centres at +0.5);
+                            extrinsic [4, 4] world-to-camera (OpenCV axes: x right, y down,
+                            z forward) for a static camera, or [N, 4, 4] one per frame
+        body_parms.npz      the pose file (Anny and other non-SMPL bodies), or
+        smpl_parms.pth      the pose file of People-Snapshot data prepared for GaussianAvatar
+      test/                 later frames of the training sequence (same files)
+      novel_pose/           (synthetic) out-of-distribution motions, static camera
+      novel_view/           (synthetic) the training A-pose seen from an orbiting camera
+
+Frames are the images sorted by file name; frame i of the images, the masks, the pose file
+and a per-frame extrinsic belong together.
+
+The pose file holds ``body_pose`` [N, 3 J] (or [N, J, 3]): axis-angle rotations of the J
+joints of the body model, joint 0 (the root) first, so it includes the global orientation
+like GaussianAvatar's 72-vector for SMPL (J = 24); ``trans`` [N, 3], the root translation;
+``beta`` [1, S] (or [S]) shape coefficients. ``body_parms.npz`` is a NumPy archive,
+``smpl_parms.pth`` a ``torch.save`` dict of tensors (read with ``weights_only=True``).
+Poses follow :meth:`gavatar_cl.body.BodyModel.pose`: for the synthetic subject,
+``body.pose(body_pose.reshape(N, J, 3), translation=trans)`` with the Anny body named in
+``metadata.json`` gives exactly the rendered meshes (S = 0: the shape is the phenotype).
+
+``metadata.json`` (optional for People-Snapshot data, which is then taken as SMPL):
+``format`` ("gavatar_cl.subject"), ``format_version``, ``body_model`` (``name``: "anny" or
+"smpl"; for Anny its version, ``phenotype``, ``up_axis`` and ``joint_names``),
+``pose_file``, ``image_size`` [H, W], ``splits`` {name: frame count}, and for synthetic
+subjects ``texture``, ``background``, ``lighting``, ``floor_height`` and ``generator``
+(every option of ``gavatar synth``, so the subject can be made again byte for byte).
+
+Loading
+=======
+
+:func:`load_subject` checks the whole folder before returning and raises one
+:class:`DatasetError` listing every problem found (missing or extra files, frame counts that
+disagree, arrays of the wrong shape, unreadable images, masks that do not match their
+images), not the first exception.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gavatar_cl.data.io import read_png
+
+FORMAT = "gavatar_cl.subject"
+FORMAT_VERSION = 1
+#: The splits, in order. Synthetic subjects have all four; People-Snapshot train and test.
+SPLITS = ("train", "test", "novel_pose", "novel_view")
+POSE_FILE = "body_parms.npz"
+SMPL_POSE_FILE = "smpl_parms.pth"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def frame_name(i: int) -> str:
+    """File name of frame ``i`` in ``images/`` and ``masks/`` of a synthetic subject."""
+    return f"{i:05d}.png"
+
+
+class DatasetError(ValueError):
+    """A subject folder with problems; ``problems`` lists them all."""
+
+    def __init__(self, root: Path, problems: list[str]):
+        self.root = root
+        self.problems = list(problems)
+        n = len(problems)
+        super().__init__(f"{root}: {n} problem{'s' if n != 1 else ''} in the subject folder:\n"
+                         + "\n".join(f"  - {p}" for p in problems))
+
+
+@dataclasses.dataclass
+class Split:
+    """One split of a subject: frames, camera and poses (images are read on demand)."""
+
+    name: str
+    folder: Path
+    frames: list[str]  #: image file names, in frame order
+    image_paths: list[Path]
+    mask_paths: list[Path]
+    intrinsic: np.ndarray  #: [3, 3] float64
+    extrinsics: np.ndarray  #: [N, 4, 4] float64 world-to-camera, one per frame
+    body_pose: np.ndarray  #: [N, J, 3] float32 axis-angle, root first
+    trans: np.ndarray  #: [N, 3] float32
+    beta: np.ndarray  #: [S] float32
+    image_size: tuple[int, int]  #: (H, W)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` as RGB [H, W, 3] uint8 (OpenCV)."""
+        img = read_png(self.image_paths[i])
+        if img is None:
+            raise DatasetError(self.folder, [f"{self.image_paths[i]}: unreadable image"])
+        return img
+
+    def mask(self, i: int) -> np.ndarray:
+        """Mask ``i`` as [H, W] uint8, 0 background .. 255 foreground."""
+        m = read_png(self.mask_paths[i], grey=True)
+        if m is None:
+            raise DatasetError(self.folder, [f"{self.mask_paths[i]}: unreadable mask"])
+        return m
+
+    def images(self) -> np.ndarray:
+        """Every frame, [N, H, W, 3] uint8."""
+        return np.stack([self.image(i) for i in range(len(self))])
+
+    def masks(self) -> np.ndarray:
+        """Every mask, [N, H, W] uint8."""
+        return np.stack([self.mask(i) for i in range(len(self))])
+
+
+@dataclasses.dataclass
+class Subject:
+    root: Path
+    metadata: dict
+    splits: dict[str, Split]
+
+    @property
+    def body_model_name(self) -> str:
+        return self.metadata["body_model"]["name"]
+
+    def __getitem__(self, split: str) -> Split:
+        return self.splits[split]
+
+    def body_model(self, smpl_path: str | os.PathLike | None = None, **kwargs):
+        """The body model the poses are for: Anny at the recorded phenotype, or SMPL from
+        the user's model file ``smpl_path`` (SMPL cannot be shipped)."""
+        name = self.body_model_name
+        if name == "anny":
+            from gavatar_cl.body import load_anny
+
+            return load_anny(self.metadata["body_model"].get("phenotype"), **kwargs)
+        if name == "smpl":
+            if smpl_path is None:
+                raise ValueError(f"{self.root}: the poses are SMPL poses; pass the path of "
+                                 f"your SMPL model file (smpl_path=...)")
+            from gavatar_cl.body import load_smpl
+
+            return load_smpl(smpl_path, **kwargs)
+        raise ValueError(f"{self.root}: unknown body model {name!r}")
+
+    def texture(self) -> np.ndarray | None:
+        """The ground-truth texture (synthetic subjects), RGB uint8, or None."""
+        name = self.metadata.get("texture")
+        return read_png(self.root / name) if name else None
+
+
+# -- reading ---------------------------------------------------------------------------------
+def _read_pose_file(path: Path, problems: list[str]) -> dict | None:
+    try:
+        if path.suffix == ".pth":
+            import torch
+
+            raw = torch.load(path, map_location="cpu", weights_only=True)
+            if not isinstance(raw, dict):
+                problems.append(f"{path}: expected a dict of tensors, got {type(raw).__name__}")
+                return None
+            return {k: np.asarray(v.detach().numpy() if hasattr(v, "detach") else v)
+                    for k, v in raw.items()}
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:  # noqa: BLE001 - reported with the rest
+        problems.append(f"{path}: unreadable pose file ({type(exc).__name__}: {exc})")
+        return None
+
+
+def _check_poses(path: Path, d: dict, n: int | None, joints: int | None, problems: list[str]):
+    """(body_pose [N, J, 3], trans [N, 3], beta [S]) or None, appending problems."""
+    bad = len(problems)
+    for key in ("body_pose", "trans", "beta"):
+        if key not in d:
+            problems.append(f"{path}: missing array `{key}`")
+    if len(problems) > bad:
+        return None
+    pose = np.asarray(d["body_pose"], np.float32)
+    trans = np.asarray(d["trans"], np.float32)
+    beta = np.asarray(d["beta"], np.float32)
+    if pose.ndim == 2 and pose.shape[1] % 3 == 0:
+        pose = pose.reshape(pose.shape[0], -1, 3)
+    if pose.ndim != 3 or pose.shape[2] != 3:
+        problems.append(f"{path}: `body_pose` must be [N, 3 J] or [N, J, 3], got "
+                        f"{list(d['body_pose'].shape)}")
+    elif joints is not None and pose.shape[1] != joints:
+        problems.append(f"{path}: `body_pose` has {pose.shape[1]} joints, the body model has "
+                        f"{joints}")
+    elif n is not None and pose.shape[0] != n:
+        problems.append(f"{path}: `body_pose` has {pose.shape[0]} frames, images/ has {n}")
+    if trans.shape != (pose.shape[0] if n is None else n, 3):
+        problems.append(f"{path}: `trans` must be [{n}, 3] (one per frame), got "
+                        f"{list(trans.shape)}")
+    if beta.ndim == 2 and beta.shape[0] == 1:
+        beta = beta[0]
+    if beta.ndim != 1:
+        problems.append(f"{path}: `beta` must be [1, S] or [S], got {list(d['beta'].shape)}")
+    for key, a in (("body_pose", pose), ("trans", trans), ("beta", beta)):
+        if a.size and not np.isfinite(a).all():
+            problems.append(f"{path}: `{key}` contains NaN or Inf")
+    return None if len(problems) > bad else (pose, trans, beta)
+
+
+def _check_camera(path: Path, n: int | None, problems: list[str]):
+    if not path.is_file():
+        problems.append(f"{path}: missing camera file")
+        return None
+    bad = len(problems)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except Exception as exc:  # noqa: BLE001
+        problems.append(f"{path}: unreadable ({type(exc).__name__}: {exc})")
+        return None
+    for key in ("intrinsic", "extrinsic"):
+        if key not in d:
+            problems.append(f"{path}: missing array `{key}`")
+    if len(problems) > bad:
+        return None
+    K = np.asarray(d["intrinsic"], np.float64)
+    E = np.asarray(d["extrinsic"], np.float64)
+    if K.shape != (3, 3):
+        problems.append(f"{path}: `intrinsic` must be [3, 3], got {list(K.shape)}")
+    elif not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
+        problems.append(f"{path}: `intrinsic` must be finite with positive focal lengths")
+    if E.shape == (4, 4):
+        E = np.broadcast_to(E, (n or 0, 4, 4)).copy()
+    elif E.ndim != 3 or E.shape[1:] != (4, 4) or (n is not None and E.shape[0] != n):
+        problems.append(f"{path}: `extrinsic` must be [4, 4] or [{'N' if n is None else n}, 4, "
+                        f"4] (one per frame), "
+                        f"got {list(E.shape)}")
+    if E.ndim == 3 and E.shape[1:] == (4, 4) and not np.isfinite(E).all():
+        problems.append(f"{path}: `extrinsic` contains NaN or Inf")
+    return None if len(problems) > bad else (K, E)
+
+
+def _list_frames(folder: Path, problems: list[str]) -> dict[str, Path] | None:
+    """{stem: path} of the images in ``folder``; other files are reported as extra."""
+    if not folder.is_dir():
+        problems.append(f"{folder}: missing folder")
+        return None
+    out: dict[str, Path] = {}
+    for p in sorted(folder.iterdir()):
+        if p.name.startswith("."):
+            continue  # hidden files (temporary files of an interrupted writer, .DS_Store)
+        if not p.is_file() or p.suffix.lower() not in IMAGE_SUFFIXES:
+            problems.append(f"{p}: extra file (not an image)")
+        elif p.stem in out:
+            problems.append(f"{p}: extra file (a second image for frame {p.stem!r})")
+        else:
+            out[p.stem] = p
+    return out
+
+
+def _check_split(root: Path, name: str, meta: dict, joints: int | None, check_images: bool,
+                 problems: list[str]) -> Split | None:
+    folder = root / name
+    bad = len(problems)
+    images = _list_frames(folder / "images", problems)
+    masks = _list_frames(folder / "masks", problems)
+    # A missing folder is one problem: the checks against it are skipped, the rest go on.
+    if images is not None and masks is not None:
+        for stem in sorted(set(images) - set(masks)):
+            problems.append(f"{folder / 'masks'}: missing mask for image {images[stem].name}")
+        for stem in sorted(set(masks) - set(images)):
+            problems.append(f"{masks[stem]}: extra mask (no image {stem}.*)")
+    masks = masks or {}
+    stems = sorted(images or {})
+    n = len(stems) if images is not None else None
+    expected = meta.get("splits", {}).get(name)
+    if n is not None and expected is not None and expected != n:
+        problems.append(f"{folder / 'images'}: {n} images, metadata.json says {expected}")
+    if n == 0:
+        problems.append(f"{folder / 'images'}: no images")
+    pose_path = folder / meta.get("pose_file", POSE_FILE)
+    if not pose_path.is_file() and (folder / SMPL_POSE_FILE).is_file():
+        pose_path = folder / SMPL_POSE_FILE
+    poses = None
+    if not pose_path.is_file():
+        problems.append(f"{pose_path}: missing pose file")
+    else:
+        d = _read_pose_file(pose_path, problems)
+        if d is not None:
+            poses = _check_poses(pose_path, d, n, joints, problems)
+    cam = _check_camera(folder / "cam_parms.npz", n, problems)
+
+    size = tuple(meta["image_size"]) if "image_size" in meta else None
+    if check_images:
+        for stem in stems:
+            img = read_png(images[stem])
+            if img is None:
+                problems.append(f"{images[stem]}: unreadable image")
+            elif size is None:
+                size = img.shape[:2]
+            elif img.shape[:2] != size:
+                problems.append(f"{images[stem]}: image is {img.shape[1]}x{img.shape[0]}, "
+                                f"expected {size[1]}x{size[0]}")
+            if stem not in masks:
+                continue
+            m = read_png(masks[stem], grey=True)
+            if m is None:
+                problems.append(f"{masks[stem]}: unreadable mask")
+            elif img is not None and m.shape != img.shape[:2]:
+                problems.append(f"{masks[stem]}: mask is {m.shape[1]}x{m.shape[0]}, its image "
+                                f"is {img.shape[1]}x{img.shape[0]}")
+    if len(problems) > bad or poses is None or cam is None:
+        return None
+    return Split(name, folder, [images[s].name for s in stems], [images[s] for s in stems],
+                 [masks[s] for s in stems], cam[0], cam[1], *poses,
+                 image_size=tuple(size) if size else (0, 0))
+
+
+def _read_metadata(root: Path, problems: list[str]) -> dict:
+    path = root / "metadata.json"
+    if not path.is_file():
+        # People-Snapshot prepared for GaussianAvatar: SMPL poses, no metadata.
+        return {"body_model": {"name": "smpl"}, "pose_file": SMPL_POSE_FILE}
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        problems.append(f"{path}: unreadable ({exc})")
+        return {"body_model": {"name": "unknown"}}
+    if not isinstance(meta, dict) or not isinstance(meta.get("body_model"), dict) \
+            or "name" not in meta["body_model"]:
+        problems.append(f"{path}: must name the body model as {{\"body_model\": {{\"name\": "
+                        f"...}}}}")
+        return {"body_model": {"name": "unknown"}}
+    if meta.get("format", FORMAT) != FORMAT or meta.get("format_version", 1) > FORMAT_VERSION:
+        problems.append(f"{path}: format {meta.get('format')!r} version "
+                        f"{meta.get('format_version')} is not {FORMAT!r} <= {FORMAT_VERSION}")
+    return meta
+
+
+def load_subject(root: str | os.PathLike, splits: list[str] | tuple[str, ...] | None = None,
+                 *, check_images: bool = True) -> Subject:
+    """Read and validate a subject folder.
+
+    Args:
+        root: the subject folder (see the module docstring for the layout).
+        splits: the splits to load (default: those listed in ``metadata.json``, else the
+            known split folders present, e.g. ``train`` and ``test`` of People-Snapshot).
+        check_images: decode every image and mask to check it (slower, thorough).
+    Raises:
+        DatasetError: listing every problem found.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(root, [f"{root}: not a folder"])
+    problems: list[str] = []
+    meta = _read_metadata(root, problems)
+    if splits is None:
+        listed = meta.get("splits")
+        if isinstance(listed, dict):  # known splits in their order, then any others
+            splits = [s for s in SPLITS if s in listed] + sorted(set(listed) - set(SPLITS))
+        else:
+            splits = [s for s in SPLITS if (root / s).is_dir()]
+        if not splits:
+            problems.append(f"{root}: no split folders ({', '.join(SPLITS)})")
+    body = meta.get("body_model", {})
+    joints = len(body["joint_names"]) if "joint_names" in body else (
+        24 if body.get("name") == "smpl" else None)
+    out = {}
+    for name in splits:
+        s = _check_split(root, name, meta, joints, check_images, problems)
+        if s is not None:
+            out[name] = s
+    if problems:
+        raise DatasetError(root, problems)
+    return Subject(root, meta, out)

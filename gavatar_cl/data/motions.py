@@ -1,0 +1,221 @@
+"""Procedural motions for the synthetic subject, as joint rotations of a :class:`BodyModel`.
+
+Poses follow the body model's convention (:meth:`BodyModel.pose`): axis-angle rotations
+local to each joint, about axes aligned with the world at rest. Rotations are built from
+rest-pose directions ("swing this bone from direction a towards direction b"), so the
+motions read the same on any body whose joints are named like Anny's (Z up, facing -Y).
+
+Every motion returns ``[N, J, 3]`` float64 axis-angle poses. Root translation is left to
+the caller (:func:`ground` puts the lowest vertex on the floor).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from gavatar_cl.body.model import BodyModel
+
+#: Novel-pose motions, in the order they are played by default.
+NOVEL_MOTIONS = ("walk", "arm_raise", "squat", "kick")
+
+_UP = np.array([0.0, 0.0, 1.0])
+_FWD = np.array([0.0, -1.0, 0.0])  # Anny faces -Y
+_BACK = -_FWD
+
+
+class Rig:
+    """Joint lookup and "swing a bone towards a direction" rotations for one body."""
+
+    def __init__(self, body: BodyModel):
+        if body.up_axis != "z":
+            raise ValueError(f"the synthetic motions are written for a Z-up body (Anny), "
+                             f"{body.name} is {body.up_axis}-up")
+        self.body = body
+        self.index = {n: i for i, n in enumerate(body.joint_names)}
+        self.joints = body.rest_joints.double().numpy()
+        self.parents = body.parents
+        self.children: dict[int, int] = {}
+        for j, p in enumerate(body.parents):
+            self.children.setdefault(p, j)  # first child: the bone's direction
+
+    def j(self, name: str) -> int:
+        try:
+            return self.index[name]
+        except KeyError:
+            raise ValueError(f"{self.body.name} has no joint {name!r} needed by the synthetic "
+                             f"motions") from None
+
+    def bone_dir(self, name: str, tip: str | None = None) -> np.ndarray:
+        """Unit rest direction from joint ``name`` to ``tip`` (default: its first child)."""
+        a = self.j(name)
+        b = self.j(tip) if tip else self.children[a]
+        d = self.joints[b] - self.joints[a]
+        return d / np.linalg.norm(d)
+
+    @staticmethod
+    def swing(a: np.ndarray, b: np.ndarray, angle) -> np.ndarray:
+        """Axis-angle [..., 3] turning direction ``a`` towards ``b`` by ``angle`` (radians)."""
+        axis = np.cross(a, b)
+        axis = axis / np.linalg.norm(axis)
+        return np.asarray(angle, np.float64)[..., None] * axis
+
+    def zeros(self, n: int) -> np.ndarray:
+        return np.zeros((n, self.body.num_joints, 3))
+
+    # -- building blocks ---------------------------------------------------------------------
+    def arm_limb(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        return (self.bone_dir(f"upperarm01.{side}", f"lowerarm01.{side}"),
+                self.bone_dir(f"lowerarm01.{side}", f"wrist.{side}"))
+
+    def add_arm(self, pose, side, raise_=0.0, forward=0.0, elbow=0.0) -> None:
+        """Raise the arm towards up, swing it forward (negative: back), bend the elbow."""
+        upper, fore = self.arm_limb(side)
+        pose[:, self.j(f"upperarm01.{side}")] += (self.swing(upper, _UP, raise_)
+                                                   + self.swing(upper, _FWD, forward))
+        pose[:, self.j(f"lowerarm01.{side}")] += self.swing(fore, _FWD, elbow)
+
+    def add_leg(self, pose, side, hip=0.0, knee=0.0, ankle=0.0, spread=0.0) -> None:
+        """Hip flexion (thigh forward), knee flexion (shin back), ankle (toes up), spread."""
+        down = -_UP
+        out = np.array([1.0 if side == "L" else -1.0, 0.0, 0.0])
+        pose[:, self.j(f"upperleg01.{side}")] += (self.swing(down, _FWD, hip)
+                                                   + self.swing(down, out, spread))
+        pose[:, self.j(f"lowerleg01.{side}")] += self.swing(down, _BACK, knee)
+        pose[:, self.j(f"foot.{side}")] += self.swing(_FWD, _UP, ankle)
+
+    def add_spine(self, pose, lean=0.0, twist=0.0) -> None:
+        """Lean the trunk forward (spread over the spine joints) and twist it about Z."""
+        names = ("spine05", "spine04", "spine03", "spine02", "spine01")
+        for n in names:
+            pose[:, self.j(n)] += (self.swing(_UP, _FWD, np.asarray(lean) / len(names))
+                                   + np.asarray(twist)[..., None] / len(names) * _UP)
+
+    def add_yaw(self, pose, yaw) -> None:
+        """Turn the whole body about the vertical axis (the root's rotation)."""
+        pose[:, self.j("root")] += np.asarray(yaw, np.float64)[..., None] * _UP
+
+
+def _times(n: int) -> np.ndarray:
+    """Frame times in (0, 1), at the middle of each of n equal steps: even one frame shows
+    a motion's peak, and back-to-back motions do not repeat their rest frames."""
+    return (np.arange(n) + 0.5) / max(n, 1)
+
+
+def _bump(t: np.ndarray) -> np.ndarray:
+    """0 -> 1 -> 0 over t in [0, 1], smooth at both ends (motions start and end at rest)."""
+    return np.sin(np.pi * np.clip(t, 0, 1)) ** 2
+
+
+# -- the training sequence -------------------------------------------------------------------
+def turn_in_place(rig: Rig, n: int, n_turn: int, rng: np.random.Generator) -> np.ndarray:
+    """People-Snapshot-like: one full turn every ``n_turn`` frames in an A-pose, with small
+    arm and leg motion (random phases and periods from ``rng``)."""
+    t = np.arange(n, dtype=np.float64)
+    pose = rig.zeros(n)
+    rig.add_yaw(pose, 2 * math.pi * t / n_turn)
+    ph = rng.uniform(0, 2 * math.pi, size=8)
+    per = rng.uniform(18, 34, size=8)
+
+    def osc(k, amp_deg, mean_deg=0.0):
+        return np.radians(mean_deg + amp_deg * np.sin(2 * math.pi * t / per[k] + ph[k]))
+
+    for s, k in (("L", 0), ("R", 2)):
+        rig.add_arm(pose, s, raise_=osc(k, 7.0, 2.0), forward=osc(k + 1, 5.0),
+                    elbow=osc(k + 1, 6.0, 10.0))
+    for s, k in (("L", 4), ("R", 5)):
+        rig.add_leg(pose, s, hip=osc(k, 3.0), knee=osc(k, 3.0, 3.0), spread=osc(k + 2, 2.0))
+    rig.add_spine(pose, lean=osc(7, 2.0))
+    return pose
+
+
+def a_pose(rig: Rig, n: int = 1) -> np.ndarray:
+    """The mean pose of :func:`turn_in_place`, facing the camera (the novel-view pose)."""
+    pose = rig.zeros(n)
+    for s in ("L", "R"):
+        rig.add_arm(pose, s, raise_=np.radians(2.0), elbow=np.radians(10.0))
+        rig.add_leg(pose, s, knee=np.radians(3.0))
+    return pose
+
+
+# -- novel poses -----------------------------------------------------------------------------
+def walk(rig: Rig, n: int) -> np.ndarray:
+    """Walking in place: two strides with opposite arm swing."""
+    ph = 2 * math.pi * 2 * np.arange(n) / n
+    env = _bump(_times(n)) ** 0.25  # eases in and out of the stride
+    pose = a_pose(rig, n)
+    for s, sign in (("L", 1.0), ("R", -1.0)):
+        swing = sign * np.sin(ph)
+        rig.add_leg(pose, s, hip=env * np.radians(28) * swing,
+                    knee=env * np.radians(30) * np.clip(-sign * np.cos(ph), 0, None) ** 1.5
+                    + env * np.radians(8))
+        rig.add_arm(pose, s, forward=-env * np.radians(25) * swing, elbow=env * np.radians(15))
+    return pose
+
+
+def arm_raise(rig: Rig, n: int) -> np.ndarray:
+    """Both arms up over the head (left first), then back down."""
+    t = _times(n)
+    pose = a_pose(rig, n)
+    rig.add_arm(pose, "L", raise_=np.radians(125) * _bump(t * 1.25), elbow=-np.radians(8))
+    rig.add_arm(pose, "R", raise_=np.radians(125) * _bump(t * 1.25 - 0.25),
+                elbow=-np.radians(8))
+    return pose
+
+
+def squat(rig: Rig, n: int) -> np.ndarray:
+    """A deep squat with the arms forward for balance."""
+    d = _bump(_times(n))
+    pose = a_pose(rig, n)
+    for s in ("L", "R"):
+        rig.add_leg(pose, s, hip=np.radians(85) * d, knee=np.radians(110) * d,
+                    ankle=-np.radians(25) * d, spread=np.radians(10) * d)
+        rig.add_arm(pose, s, forward=np.radians(75) * d, raise_=-np.radians(10) * d)
+    rig.add_spine(pose, lean=np.radians(25) * d)
+    return pose
+
+
+def kick(rig: Rig, n: int) -> np.ndarray:
+    """A front kick with the right leg: chamber, extend, return."""
+    t = _times(n)
+    pose = a_pose(rig, n)
+    lift = _bump(t)
+    bend = _bump(t * 2) + _bump(t * 2 - 1)  # knee bent going up and coming down
+    rig.add_leg(pose, "R", hip=np.radians(80) * lift, knee=np.radians(80) * bend)
+    rig.add_leg(pose, "L", knee=np.radians(8) * lift)
+    for s in ("L", "R"):
+        rig.add_arm(pose, s, raise_=np.radians(25) * lift, forward=np.radians(20) * lift,
+                    elbow=np.radians(40) * lift)
+    rig.add_spine(pose, lean=-np.radians(8) * lift)
+    return pose
+
+
+_MOTIONS = {"walk": walk, "arm_raise": arm_raise, "squat": squat, "kick": kick}
+
+
+def novel_poses(rig: Rig, n: int, motions=NOVEL_MOTIONS, yaw_deg: float = -25.0) -> np.ndarray:
+    """``n`` frames playing ``motions`` one after another (frames split as evenly as
+    possible), turned by ``yaw_deg`` so that limbs moving forward are seen."""
+    unknown = [m for m in motions if m not in _MOTIONS]
+    if unknown or not motions:
+        raise ValueError(f"unknown motions {unknown}; known: {sorted(_MOTIONS)}")
+    counts = [n // len(motions) + (i < n % len(motions)) for i in range(len(motions))]
+    parts = [_MOTIONS[m](rig, c) for m, c in zip(motions, counts, strict=True) if c]
+    pose = np.concatenate(parts) if parts else rig.zeros(0)
+    rig.add_yaw(pose, np.full(len(pose), np.radians(yaw_deg)))
+    return pose
+
+
+def ground(body: BodyModel, pose: torch.Tensor, floor: float,
+           chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """(translation [N, 3], posed vertices [N, V, 3]) putting each frame's lowest vertex on
+    ``floor`` (height along Z), so feet stay on the ground in squats and kicks."""
+    verts = []
+    for i in range(0, pose.shape[0], chunk):
+        verts.append(body.pose(pose[i:i + chunk], backend="torch").vertices)
+    v = torch.cat(verts) if verts else torch.zeros(0, body.num_vertices, 3, dtype=body.dtype)
+    trans = torch.zeros(v.shape[0], 3, dtype=v.dtype)
+    trans[:, 2] = floor - v[..., 2].amin(1)
+    return trans, v + trans[:, None]
