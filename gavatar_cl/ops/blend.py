@@ -40,13 +40,13 @@ def _variant(rows: int) -> tuple[str, dict]:
 REC = 16  # kernels/common.h: floats per packed splat record
 
 
-def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning,
-          srecs: torch.Tensor):
-    """Enqueue pack_splats (one record per Gaussian, pooled scratch) and gather_recs (one per
-    sorted intersection, into ``srecs``, which the backward reuses); returns srecs' buffer."""
+def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
+    """Enqueue pack_splats (one record per Gaussian) and gather_recs (one per sorted
+    intersection); returns the latter's buffer, which the backward reuses. Both come from
+    the buffer pool: fresh memory of this size would cost milliseconds of page faults."""
     rt = tr.rt
     n, m = means2d.shape[0], binning.num_intersections
-    out = tr.output(srecs)
+    out = rt.alloc(4 * REC * m)
     if n and m:
         recs = rt.alloc(4 * REC * n)
         k = rt.kernel("blend_fwd", "pack_splats", {"FIXED_OPACITY": int(fixed is not None)})
@@ -77,24 +77,23 @@ class _Blend(torch.autograd.Function):
         final_T = torch.empty(H, W)
         n_contrib = torch.empty(H, W, dtype=torch.int32)
         n = means2d.shape[0]
-        srecs = torch.empty(binning.num_intersections, REC)
         rows = blend_rows(rt)
         with Transfer(rt) as tr:
-            srecs_buf = _pack(tr, means2d, conics, opacities, colors, fixed, binning, srecs)
+            srecs = _pack(tr, means2d, conics, opacities, colors, fixed, binning)
             suffix, var = _variant(rows)
             tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd" + suffix, var),
                       *_launch_shape(rows, settings),
-                      *_common_args(tr, srecs_buf, bg, binning, settings),
+                      *_common_args(tr, srecs, bg, binning, settings),
                       tr.output(image), tr.output(final_T), tr.output(n_contrib))
         ctx.binning, ctx.settings, ctx.rows = binning, settings, rows
-        ctx.n = n
-        ctx.save_for_backward(srecs, bg, final_T, n_contrib)
+        ctx.n, ctx.srecs = n, srecs  # a pooled device buffer, back to the pool with ctx
+        ctx.save_for_backward(bg, final_T, n_contrib)
         ctx.mark_non_differentiable(n_contrib)
         return image, final_T, n_contrib
 
     @staticmethod
     def backward(ctx, g_image, g_T, _gn):
-        srecs, bg, final_T, n_contrib = ctx.saved_tensors
+        bg, final_T, n_contrib = ctx.saved_tensors
         need = ctx.needs_input_grad
         b, s = ctx.binning, ctx.settings
         n, m = ctx.n, b.num_intersections
@@ -122,7 +121,7 @@ class _Blend(torch.autograd.Function):
             tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd" + suffix,
                                             {**var, **rows_var}),
                       *_launch_shape(ctx.rows, s),
-                      *_common_args(tr, tr.input(srecs), bg, b, s),
+                      *_common_args(tr, ctx.srecs, bg, b, s),
                       tr.input(final_T), tr.input(n_contrib),
                       tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),
                       tr.input(b.slots), slot_grads)
