@@ -263,8 +263,8 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             int16 use = cand & (alpha > 0.0f);
             if (!any16(use)) continue;
             touched = 1;
-            float16 one_m = 1.f - alpha;
-            T[r] = sel16(T[r], T[r] / one_m, use);
+            float16 inv = 1.f / (1.f - alpha);       /* one division serves both uses */
+            T[r] = sel16(T[r], T[r] * inv, use);
             float16 wgt = sel16((float16)(0.f), alpha * T[r], use);
             g6 += wgt * dr[r]; g7 += wgt * dg[r]; g8 += wgt * db[r];
             acc_r[r] = sel16(acc_r[r], last_a[r] * last_r[r] + (1.f - last_a[r]) * acc_r[r], use);
@@ -275,7 +275,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             last_b[r] = sel16(last_b[r], (float16)(col.z), use);
             float16 dL_da = (col.x - acc_r[r]) * dr[r] + (col.y - acc_g[r]) * dg[r]
                           + (col.z - acc_b[r]) * db[r];
-            dL_da = dL_da * T[r] + (-Tfin[r] / one_m) * bgdot[r];
+            dL_da = dL_da * T[r] + (-Tfin[r] * inv) * bgdot[r];
             last_a[r] = sel16(last_a[r], alpha, use);
 #if EXACT_ALPHA_GRAD
             use &= ~(o * G > ALPHA_MAX);   /* capped: alpha does not move */
