@@ -47,7 +47,7 @@ class _ScreenGrad(torch.autograd.Function):
 
 class _OneMinus(torch.autograd.Function):
     """1 - x for CPU tensors, computed by numpy: torch's threaded elementwise ops stall
-    beside busy OpenCL CPU worker threads (see validate.py)."""
+    when the cores are oversubscribed (see validate.py)."""
 
     @staticmethod
     def forward(ctx, x):

@@ -1,8 +1,9 @@
 """Input checks shared by the public entry points: clear errors naming the argument.
 
-Checks of CPU tensors run in numpy (single-threaded, on a zero-copy view): torch's
-multi-threaded reductions stall for milliseconds when the OpenCL CPU runtime's worker
-threads hold the cores, and these checks run on every call.
+Checks of CPU tensors run in numpy (single-threaded, on a zero-copy view): on a 100k x 3
+tensor here torch's threaded reduction takes ~0.5 ms against numpy's 0.04 ms, and tens of
+ms when the cores are oversubscribed (OpenCL CPU workers, other processes); these checks run
+on every call.
 """
 
 from __future__ import annotations
