@@ -86,13 +86,95 @@ def _add_synth(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _train(args) -> int:
+    from gavatar_cl.avatar.model import AvatarConfig
+    from gavatar_cl.data.dataset import DatasetError
+    from gavatar_cl.train.stage1 import TrainConfig, TrainingError, train_stage1
+
+    if args.stage != "1":
+        print("gavatar train: only stage 1 is implemented (stage 2, the pose encoder, is "
+              "not built yet)", file=sys.stderr)
+        return 2
+    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
+                     image_size=args.image_size, ckpt_every=args.ckpt_every, seed=args.seed,
+                     scale_warmup_iters=args.scale_warmup)
+    mc = AvatarConfig(query_res=args.query_res, feat_channels=args.feat_channels,
+                      feat_res=args.feat_res, mlp_width=args.mlp_width,
+                      mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
+                      motion_refinement=not args.no_motion_refinement)
+    try:
+        r = train_stage1(args.data, args.out, tc, mc, resume=args.resume,
+                         progress=not args.quiet)
+    except (TrainingError, DatasetError) as exc:
+        print(f"gavatar train: {exc}", file=sys.stderr)
+        return 1
+    t = r["time_per_iteration"]
+    print(f"stage 1: {r['iterations']} iterations, {r['num_gaussians']} Gaussians, last loss "
+          f"{r['loss']:.5f}, train PSNR {r['psnr']:.2f} dB, {r['seconds']:.0f} s; per "
+          f"iteration: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
+    if args.eval:
+        from gavatar_cl.eval.metrics import main_eval
+
+        main_eval(args.out, ["test", "novel_pose", "novel_view"])
+    return 0
+
+
+def _add_train(sub) -> None:
+    p = sub.add_parser("train", help="train the avatar (stage 1)",
+                       description="Train GaussianAvatar's stage 1 (feature tensor, decoder, "
+                       "motion refinement) on a subject folder. Stage 2 is not built yet.")
+    p.add_argument("--data", help="subject folder (not needed with --resume)")
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--stage", default="1", choices=["1", "2", "all"])
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=1, choices=[1, 2])
+    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
+    p.add_argument("--image-size", type=int, default=None,
+                   help="square render size (default: the data's)")
+    p.add_argument("--query-res", type=int, default=128, help="UV query resolution")
+    p.add_argument("--feat-channels", type=int, default=64)
+    p.add_argument("--feat-res", type=int, default=128)
+    p.add_argument("--mlp-width", type=int, default=128)
+    p.add_argument("--mlp-depth", type=int, default=8)
+    p.add_argument("--mlp-skip", type=int, default=5)
+    p.add_argument("--scale-warmup", type=int, default=None,
+                   help="iterations with the scale fixed (default: the paper's, scaled)")
+    p.add_argument("--no-motion-refinement", action="store_true",
+                   help="keep the data's poses fixed")
+    p.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue RUN's checkpoint")
+    p.add_argument("--eval", action="store_true",
+                   help="evaluate on test, novel_pose and novel_view afterwards")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _eval(args) -> int:
+    from gavatar_cl.eval.metrics import main_eval
+    from gavatar_cl.train.stage1 import TrainingError
+
+    try:
+        main_eval(args.run, args.splits.split(","), backend=args.backend)
+    except TrainingError as exc:
+        print(f"gavatar eval: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gavatar", description="GaussianAvatar on OpenCL")
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("info", help="list OpenCL devices and the one gavatar_cl uses")
     _add_synth(sub)
+    _add_train(sub)
+    pe = sub.add_parser("eval", help="evaluate a trained run (PSNR, SSIM, image grids)")
+    pe.add_argument("run")
+    pe.add_argument("--splits", default="test,novel_pose,novel_view")
+    pe.add_argument("--backend", default=None, choices=["opencl", "torch"])
     args = parser.parse_args(argv)
-    return {"info": _info, "synth": _synth}[args.command](args)
+    if args.command == "train" and not args.resume and not args.data:
+        parser.error("train: --data is required (unless --resume)")
+    return {"info": _info, "synth": _synth, "train": _train, "eval": _eval}[args.command](args)
 
 
 if __name__ == "__main__":

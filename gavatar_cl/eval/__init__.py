@@ -1,0 +1,5 @@
+"""Image metrics and evaluation of trained runs."""
+
+from gavatar_cl.eval.metrics import evaluate_run, psnr, ssim, write_grid
+
+__all__ = ["evaluate_run", "psnr", "ssim", "write_grid"]

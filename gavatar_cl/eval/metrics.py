@@ -1,0 +1,112 @@
+"""PSNR, SSIM, evaluation of a trained run on a split, and a truth | render | error grid."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from gavatar_cl.data import io
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """PSNR in dB of images in [0, 1] ([..., 3, H, W]), one value per leading index."""
+    mse = ((a - b) ** 2).flatten(-3).mean(-1)
+    return -10 * torch.log10(mse.clamp_min(1e-12))
+
+
+def _gauss(size: int = 11, sigma: float = 1.5, dtype=torch.float32) -> torch.Tensor:
+    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
+    g = torch.exp(-x * x / (2 * sigma * sigma))
+    return g / g.sum()
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor:
+    """Mean SSIM (Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K = 0.01, 0.03) of
+    images in [0, 1], [B, C, H, W] -> [B]. Differentiable; 'same' zero padding as the
+    3DGS code uses."""
+    c = a.shape[1]
+    g = _gauss(window, dtype=a.dtype)
+    k = (g[:, None] * g[None, :]).expand(c, 1, window, window).contiguous()
+
+    def filt(x):
+        return F.conv2d(x, k, padding=window // 2, groups=c)
+
+    mu_a, mu_b = filt(a), filt(b)
+    s_aa = filt(a * a) - mu_a * mu_a
+    s_bb = filt(b * b) - mu_b * mu_b
+    s_ab = filt(a * b) - mu_a * mu_b
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    m = ((2 * mu_a * mu_b + c1) * (2 * s_ab + c2)) / (
+        (mu_a * mu_a + mu_b * mu_b + c1) * (s_aa + s_bb + c2))
+    return m.flatten(1).mean(1)
+
+
+def write_grid(path: str | os.PathLike, truth: torch.Tensor, render: torch.Tensor,
+               max_rows: int = 4) -> None:
+    """PNG grid, one row per frame: truth | render | error (|truth - render| x 4, clipped),
+    written atomically. ``truth``/``render`` [B, 3, H, W] in [0, 1]."""
+    rows = []
+    for t, r in list(zip(truth, render, strict=True))[:max_rows]:
+        err = ((t - r).abs().mean(0, keepdim=True) * 4).clamp(0, 1).expand(3, -1, -1)
+        rows.append(torch.cat([t, r.clamp(0, 1), err], -1))
+    img = torch.cat(rows, -2).permute(1, 2, 0).detach().numpy()
+    io.write_png(path, (img * 255 + 0.5).astype(np.uint8))
+
+
+@torch.no_grad()
+def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | None = None,
+                 data: str | os.PathLike | None = None, grid: bool = True,
+                 max_frames: int | None = None) -> dict:
+    """Render a trained run's avatar for every frame of ``split`` (test / novel_pose /
+    novel_view / train) with the split's poses and cameras, and compare with the images.
+
+    The train split uses the refined per-frame poses; other splits use the data's poses.
+    Returns {"split", "frames", "psnr", "ssim", "psnr_per_frame"}; writes
+    ``RUN/eval/{split}.json`` and ``RUN/eval/{split}_grid.png``.
+    """
+    from gavatar_cl.train.stage1 import load_run, split_tensors
+
+    run = Path(run)
+    model, cfg, subject = load_run(run, data=data)
+    size = cfg["image_size"]
+    sp = subject[split]
+    images, K, ext, pose, trans = split_tensors(sp, size, model.body.num_joints)
+    n = len(sp) if max_frames is None else min(len(sp), max_frames)
+    be = backend or cfg["backend"]
+    renders = []
+    for i in range(n):
+        e = ext[i] if ext.ndim == 3 else ext
+        if split == "train":
+            out = model.render(torch.tensor([i]), K, e, size, size, backend=be)
+        else:
+            out = model.render(None, K, e, size, size, pose=pose[i:i + 1],
+                               trans=trans[i:i + 1], backend=be)
+        renders.append(out.images[0].clamp(0, 1))
+    ren = torch.stack(renders)
+    gt = images[:n]
+    p, s = psnr(ren, gt), ssim(ren, gt)
+    res = {"split": split, "frames": n, "psnr": float(p.mean()), "ssim": float(s.mean()),
+           "psnr_per_frame": [round(float(x), 3) for x in p]}
+    io.write_json(run / "eval" / f"{split}.json", res)
+    if grid:
+        idx = torch.linspace(0, n - 1, min(4, n)).round().long()
+        write_grid(run / "eval" / f"{split}_grid.png", gt[idx], ren[idx])
+    return res
+
+
+def main_eval(run: str, splits: list[str], backend: str | None = None) -> dict:
+    """Evaluate ``run`` on each split; print and return {split: metrics}."""
+    out = {}
+    for s in splits:
+        r = evaluate_run(run, s, backend=backend)
+        out[s] = r
+        print(f"{s}: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.4f} ({r['frames']} frames)")
+    io.write_json(Path(run) / "eval" / "metrics.json",
+                  {k: {"psnr": v["psnr"], "ssim": v["ssim"], "frames": v["frames"]}
+                   for k, v in out.items()})
+    return json.loads(json.dumps(out))
