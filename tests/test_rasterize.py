@@ -250,3 +250,22 @@ def test_backend_switch(monkeypatch):
         import gavatar_cl.backend as be
         be._current = None
     torch.testing.assert_close(a, b, rtol=0, atol=tol(64, 1.0))
+
+
+@pytest.mark.parametrize("mode", ["map", "copy"])
+def test_bridge_paths_give_the_same_result(mode, monkeypatch):
+    """The zero-copy path PoCL takes, the spec's map path (other host-unified devices) and
+    the copying path (discrete GPUs) render and differentiate identically."""
+    from gavatar_cl.cl import get_runtime
+
+    scene = as_dtype(random_scene(n=300, seed=18), torch.float32)
+    ref = _grads(scene, camera(), ["means3D", "colors_precomp"])
+    rt = get_runtime()
+    monkeypatch.setattr(rt, "is_pocl", False)
+    monkeypatch.setattr(rt, "host_align", 128)
+    if mode == "copy":
+        monkeypatch.setattr(rt, "zero_copy", False)
+    out = _grads(scene, camera(), ["means3D", "colors_precomp"])
+    assert torch.equal(ref[0], out[0]) and torch.equal(ref[1], out[1])
+    for k in ref[2]:
+        assert torch.equal(ref[2][k], out[2][k])

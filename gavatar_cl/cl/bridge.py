@@ -14,8 +14,6 @@ import torch
 from gavatar_cl.cl import timing
 from gavatar_cl.cl.device import Runtime
 
-_ALIGN = 64
-
 
 class Transfer:
     """Scope of one op call: bridges tensors, launches kernels, syncs outputs on exit.
@@ -39,9 +37,10 @@ class Transfer:
             for tensor, buf, staging in self._outputs:
                 if staging is not None:
                     cl.enqueue_copy(q, staging.numpy(), buf, is_blocking=False)
-                elif not self.rt.is_cpu:
+                elif not self.rt.is_pocl:
                     # Mapping is the portable way to make device writes visible in host
-                    # memory (integrated GPUs); CPU devices write the host pages directly.
+                    # memory (integrated GPUs, other CPU runtimes); PoCL writes the host
+                    # pages directly.
                     arr, _ = cl.enqueue_map_buffer(
                         q, buf, cl.map_flags.READ, 0, (max(tensor.numel(), 1),),
                         _np_dtype(tensor), is_blocking=False,
@@ -64,7 +63,7 @@ class Transfer:
             return self.rt.dummy
         mf = cl.mem_flags
         host = t.detach()
-        if self.rt.zero_copy and host.data_ptr() % _ALIGN == 0:
+        if self.rt.zero_copy and host.data_ptr() % self.rt.host_align == 0:
             flags = (mf.READ_WRITE if write else mf.READ_ONLY) | mf.USE_HOST_PTR
             buf = cl.Buffer(self.rt.context, flags, hostbuf=host.numpy())
             self._keep.append(host)

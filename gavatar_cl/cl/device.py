@@ -60,13 +60,18 @@ class Runtime:
         )
         self.pool = cl.tools.MemoryPool(cl.tools.ImmediateAllocator(self.queue))
         self.zero_copy = bool(self.device.host_unified_memory)
+        self.is_pocl = "Portable Computing Language" in self.device.platform.name
+        # Host pointers wrapped in place: the device's base alignment (bits), as the spec
+        # asks; PoCL uses any host pointer as it is (the tests check its results), and 64
+        # bytes -- torch's own alignment -- keeps every tensor zero-copy there.
+        self.host_align = 64 if self.is_pocl else max(
+            64, int(self.device.mem_base_addr_align) // 8)
         self.is_cpu = bool(self.device.type & cl.device_type.CPU)
         self.max_work_group_size = int(self.device.max_work_group_size)
         self.local_mem_size = int(self.device.local_mem_size)
         self.compute_units = int(self.device.max_compute_units)
         # PoCL compiles with clang, which takes __builtin_sqrtf & co. (common.h)
-        self.base_defines = {"CLANG_BUILTINS": int("Portable Computing Language"
-                                                   in self.device.platform.name)}
+        self.base_defines = {"CLANG_BUILTINS": int(self.is_pocl)}
         self._programs: dict = {}
         self._kernels: dict = {}
         self._lock = threading.Lock()
