@@ -57,11 +57,8 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
 #endif
     const int item = get_local_id(0);
     const int tile = get_global_id(1);
-    const int tx = tile % grid_x, ty = tile / grid_x;
-    const int py0 = ty * TILE + item * ROWS;
-    const int nrows = imax(0, imin(ROWS, H - py0));
-    const int x0 = tx * TILE;
-    const int ncols = imin(TILE, W - x0);
+    int x0, py0, ncols, nrows;
+    tile_block(tile, item * ROWS, ROWS, grid_x, W, H, &x0, &py0, &ncols, &nrows);
     const int start = ranges[2 * tile];
     const int hw = H * W;
 
@@ -205,11 +202,8 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
                             __global float *grads)
 {
     const int tile = get_global_id(1);
-    const int tx = tile % grid_x, ty = tile / grid_x;
-    const int py0 = ty * TILE;
-    const int nrows = imin(TILE, H - py0);
-    const int x0 = tx * TILE;
-    const int ncols = imin(TILE, W - x0);
+    int x0, py0, ncols, nrows;
+    tile_block(tile, 0, TILE, grid_x, W, H, &x0, &py0, &ncols, &nrows);
     const int start = ranges[2 * tile];
     const int hw = H * W;
 

@@ -66,12 +66,9 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
 {
     const int item = get_global_id(0);
     const int tile = get_global_id(1);
-    const int tx = tile % grid_x, ty = tile / grid_x;
-    const int py0 = ty * TILE + item * ROWS;
-    const int nrows = imin(ROWS, H - py0);
+    int x0, py0, ncols, nrows;
+    tile_block(tile, item * ROWS, ROWS, grid_x, W, H, &x0, &py0, &ncols, &nrows);
     if (nrows <= 0) return;
-    const int x0 = tx * TILE;
-    const int ncols = imin(TILE, W - x0);
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
 
     float T[NPIX], Cr[NPIX], Cg[NPIX], Cb[NPIX];
@@ -138,11 +135,8 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
                             __global int *n_contrib)
 {
     const int tile = get_global_id(1);
-    const int tx = tile % grid_x, ty = tile / grid_x;
-    const int py0 = ty * TILE;
-    const int nrows = imin(TILE, H - py0);
-    const int x0 = tx * TILE;
-    const int ncols = imin(TILE, W - x0);
+    int x0, py0, ncols, nrows;
+    tile_block(tile, 0, TILE, grid_x, W, H, &x0, &py0, &ncols, &nrows);
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
 
     float16 T[TILE], Cr[TILE], Cg[TILE], Cb[TILE];

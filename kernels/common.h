@@ -119,6 +119,18 @@ inline float splat_power(float3 con, float dx, float dy)
     return -0.5f * (con.x * dx * dx + con.z * dy * dy) - con.y * dx * dy;
 }
 
+/* The pixels a blend work-item owns: the rows [*py0, *py0 + *nrows) (nrows >= 0) and the
+ * columns [*x0, *x0 + *ncols) of `rows` rows from row `row0` of tile `tile`, clipped to the
+ * image. One definition, so the forward and backward passes cover the same pixels. */
+inline void tile_block(int tile, int row0, int rows, int grid_x, int W, int H, int *x0,
+                       int *py0, int *ncols, int *nrows)
+{
+    *x0 = (tile % grid_x) * TILE;
+    *py0 = (tile / grid_x) * TILE + row0;
+    *ncols = imin(TILE, W - *x0);
+    *nrows = imax(0, imin(rows, H - *py0));
+}
+
 /* A splat as the blend reads it: one 16-float record per Gaussian (blend_fwd.cl:
  * pack_splats), so a tile's walk touches one cache line per splat. */
 #define REC 16

@@ -183,13 +183,17 @@ def _read_pose_file(path: Path, problems: list[str]) -> dict | None:
         return None
 
 
+def _has_arrays(path: Path, d: dict, keys, problems: list[str]) -> bool:
+    """Append a problem for each of ``keys`` missing from ``d``; True when none is."""
+    missing = [k for k in keys if k not in d]
+    problems.extend(f"{path}: missing array `{k}`" for k in missing)
+    return not missing
+
+
 def _check_poses(path: Path, d: dict, n: int | None, joints: int | None, problems: list[str]):
     """(body_pose [N, J, 3], trans [N, 3], beta [S]) or None, appending problems."""
     bad = len(problems)
-    for key in ("body_pose", "trans", "beta"):
-        if key not in d:
-            problems.append(f"{path}: missing array `{key}`")
-    if len(problems) > bad:
+    if not _has_arrays(path, d, ("body_pose", "trans", "beta"), problems):
         return None
     pose = np.asarray(d["body_pose"], np.float32)
     trans = np.asarray(d["trans"], np.float32)
@@ -228,10 +232,7 @@ def _check_camera(path: Path, n: int | None, problems: list[str]):
     except Exception as exc:  # noqa: BLE001
         problems.append(f"{path}: unreadable ({type(exc).__name__}: {exc})")
         return None
-    for key in ("intrinsic", "extrinsic"):
-        if key not in d:
-            problems.append(f"{path}: missing array `{key}`")
-    if len(problems) > bad:
+    if not _has_arrays(path, d, ("intrinsic", "extrinsic"), problems):
         return None
     K = np.asarray(d["intrinsic"], np.float64)
     E = np.asarray(d["extrinsic"], np.float64)
