@@ -86,79 +86,156 @@ def _add_synth(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _train(args) -> int:
+def _model_config(args):
     from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.data.dataset import DatasetError
-    from gavatar_cl.train.stage1 import TrainConfig, TrainingError, train_stage1
 
-    if args.stage != "1":
-        print("gavatar train: only stage 1 is implemented (stage 2, the pose encoder, is "
-              "not built yet)", file=sys.stderr)
+    mr = {"auto": None, "on": True, "off": False}[args.motion_refinement]
+    if args.no_motion_refinement:
+        mr = False
+    return AvatarConfig(query_res=args.query_res, feat_channels=args.feat_channels,
+                        feat_res=args.feat_res, mlp_width=args.mlp_width,
+                        mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
+                        motion_refinement=mr, anisotropic=args.anisotropic,
+                        learn_opacity=args.learn_opacity, encoder_width=args.encoder_width)
+
+
+def _print_summary(r: dict) -> None:
+    t = r["time_per_iteration"]
+    print(f"stage {r['stage']}: {r['iterations']} iterations, {r['num_gaussians']} Gaussians, "
+          f"last loss {r['loss']:.5f}, train PSNR {r['psnr']:.2f} dB, {r['seconds']:.0f} s; "
+          f"per iteration: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
+
+
+def train_run(args) -> list[dict]:
+    """Stage 1, the export and stage 2 as ``args.stage`` asks, resuming where a run stopped.
+    Returns the summaries of the stages trained."""
+    from gavatar_cl.train import runs
+    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
+    from gavatar_cl.train.stage2 import Stage2Config, train_stage2
+
+    out, summaries = args.out, []
+    stages = {"1": [1], "2": [2], "all": [1, 2]}[args.stage]
+    if 1 in stages:
+        tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
+                         image_size=args.image_size, ckpt_every=args.ckpt_every,
+                         seed=args.seed, scale_warmup_iters=args.scale_warmup,
+                         lpips_weights=args.lpips_weights)
+        done = False
+        if args.resume and runs.checkpoint_path(out, 1).is_file():
+            ck = runs.read_checkpoint(runs.checkpoint_path(out, 1))
+            done = ck["iteration"] >= ck["total_iterations"]
+        if not done:
+            summaries.append(train_stage1(args.data, out, tc, _model_config(args),
+                                          resume=args.resume, progress=not args.quiet))
+    if 2 in stages:
+        c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every,
+                          seed=args.seed, lpips_weights=args.lpips_weights)
+        done = False
+        if args.resume and runs.checkpoint_path(out, 2).is_file():
+            ck = runs.read_checkpoint(runs.checkpoint_path(out, 2))
+            done = ck["iteration"] >= ck["total_iterations"]
+        if not done:
+            summaries.append(train_stage2(out, c2, resume=args.resume,
+                                          progress=not args.quiet))
+    return summaries
+
+
+def _train(args) -> int:
+    from gavatar_cl.data.dataset import DatasetError
+    from gavatar_cl.train import TrainingError
+
+    if args.stage == "2" and args.data:
+        print("gavatar train: --stage 2 continues a run's stage 1 (its data is in "
+              "RUN/config.json); leave out --data", file=sys.stderr)
         return 2
-    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
-                     image_size=args.image_size, ckpt_every=args.ckpt_every, seed=args.seed,
-                     scale_warmup_iters=args.scale_warmup)
-    mc = AvatarConfig(query_res=args.query_res, feat_channels=args.feat_channels,
-                      feat_res=args.feat_res, mlp_width=args.mlp_width,
-                      mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
-                      motion_refinement=not args.no_motion_refinement)
     try:
-        r = train_stage1(args.data, args.out, tc, mc, resume=args.resume,
-                         progress=not args.quiet)
+        for r in train_run(args):
+            _print_summary(r)
+        if args.eval:
+            from gavatar_cl.eval.metrics import main_eval
+
+            main_eval(args.out, lpips_weights=args.lpips_weights)
     except (TrainingError, DatasetError) as exc:
         print(f"gavatar train: {exc}", file=sys.stderr)
         return 1
-    t = r["time_per_iteration"]
-    print(f"stage 1: {r['iterations']} iterations, {r['num_gaussians']} Gaussians, last loss "
-          f"{r['loss']:.5f}, train PSNR {r['psnr']:.2f} dB, {r['seconds']:.0f} s; per "
-          f"iteration: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
-    if args.eval:
-        from gavatar_cl.eval.metrics import main_eval
-
-        main_eval(args.out, ["test", "novel_pose", "novel_view"])
     return 0
 
 
+def _add_model_args(p) -> None:
+    g = p.add_argument_group("model")
+    g.add_argument("--query-res", type=int, default=128, help="UV query resolution")
+    g.add_argument("--feat-channels", type=int, default=64)
+    g.add_argument("--feat-res", type=int, default=128,
+                   help="feature tensor and position map side")
+    g.add_argument("--mlp-width", type=int, default=128)
+    g.add_argument("--mlp-depth", type=int, default=8)
+    g.add_argument("--mlp-skip", type=int, default=5)
+    g.add_argument("--encoder-width", type=int, default=16,
+                   help="stage 2's UNet channels at full resolution")
+    g.add_argument("--anisotropic", action="store_true",
+                   help="three scales and a rotation per Gaussian (paper: isotropic)")
+    g.add_argument("--learn-opacity", action="store_true", help="paper: opacity 1")
+    g.add_argument("--motion-refinement", default="auto", choices=["auto", "on", "off"],
+                   help="refine per-frame poses in stage 1 (auto: on unless the data's "
+                   "poses are ground truth)")
+    g.add_argument("--no-motion-refinement", action="store_true",
+                   help="same as --motion-refinement off")
+
+
+def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
+    g = p.add_argument_group("schedule")
+    g.add_argument("--epochs", type=int, default=epochs, help="stage-1 epochs")
+    g.add_argument("--stage2-epochs", type=int, default=epochs2)
+    g.add_argument("--batch-size", type=int, default=1, choices=[1, 2])
+    g.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
+    g.add_argument("--image-size", type=int, default=None,
+                   help="square render size (default: the data's)")
+    g.add_argument("--scale-warmup", type=int, default=None,
+                   help="iterations with the scale fixed (default: the paper's, scaled)")
+    g.add_argument("--lpips-weights", default=None,
+                   help="local LPIPS (AlexNet) weights: adds the LPIPS loss and metric "
+                   "(without it LPIPS is off; nothing is downloaded)")
+    g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
+    g.add_argument("--seed", type=int, default=0)
+
+
 def _add_train(sub) -> None:
-    p = sub.add_parser("train", help="train the avatar (stage 1)",
-                       description="Train GaussianAvatar's stage 1 (feature tensor, decoder, "
-                       "motion refinement) on a subject folder. Stage 2 is not built yet.")
-    p.add_argument("--data", help="subject folder (not needed with --resume)")
+    p = sub.add_parser("train", help="train the avatar (stage 1, stage 2 or both)",
+                       description="Train GaussianAvatar: stage 1 (feature tensor, decoder, "
+                       "motion refinement), the between-stage export of the train and test "
+                       "splits, and stage 2 (the pose encoder).")
+    p.add_argument("--data", help="subject folder (not needed with --resume or --stage 2)")
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--stage", default="1", choices=["1", "2", "all"])
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--batch-size", type=int, default=1, choices=[1, 2])
-    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
-    p.add_argument("--image-size", type=int, default=None,
-                   help="square render size (default: the data's)")
-    p.add_argument("--query-res", type=int, default=128, help="UV query resolution")
-    p.add_argument("--feat-channels", type=int, default=64)
-    p.add_argument("--feat-res", type=int, default=128)
-    p.add_argument("--mlp-width", type=int, default=128)
-    p.add_argument("--mlp-depth", type=int, default=8)
-    p.add_argument("--mlp-skip", type=int, default=5)
-    p.add_argument("--scale-warmup", type=int, default=None,
-                   help="iterations with the scale fixed (default: the paper's, scaled)")
-    p.add_argument("--no-motion-refinement", action="store_true",
-                   help="keep the data's poses fixed")
-    p.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resume", action="store_true", help="continue RUN's checkpoint")
-    p.add_argument("--eval", action="store_true",
-                   help="evaluate on test, novel_pose and novel_view afterwards")
+    _add_model_args(p)
+    _add_schedule_args(p, 20, 10)
+    p.add_argument("--resume", action="store_true", help="continue RUN where it stopped")
+    p.add_argument("--eval", action="store_true", help="evaluate every split afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _eval(args) -> int:
     from gavatar_cl.eval.metrics import main_eval
-    from gavatar_cl.train.stage1 import TrainingError
+    from gavatar_cl.train import TrainingError
 
     try:
-        main_eval(args.run, args.splits.split(","), backend=args.backend)
-    except TrainingError as exc:
+        main_eval(args.run, args.splits.split(",") if args.splits else None,
+                  backend=args.backend, stage=args.stage, lpips_weights=args.lpips_weights)
+    except (TrainingError, ValueError) as exc:
         print(f"gavatar eval: {exc}", file=sys.stderr)
         return 1
     return 0
+
+
+def _add_eval(sub) -> None:
+    pe = sub.add_parser("eval", help="evaluate a trained run (PSNR, SSIM, image grids)")
+    pe.add_argument("run")
+    pe.add_argument("--splits", default=None,
+                    help="comma-separated (default: test, novel_pose, novel_view present)")
+    pe.add_argument("--stage", type=int, default=None, choices=[1, 2],
+                    help="default: the latest trained")
+    pe.add_argument("--backend", default=None, choices=["opencl", "torch"])
+    pe.add_argument("--lpips-weights", default=None, help="local LPIPS weights: adds LPIPS")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -167,13 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("info", help="list OpenCL devices and the one gavatar_cl uses")
     _add_synth(sub)
     _add_train(sub)
-    pe = sub.add_parser("eval", help="evaluate a trained run (PSNR, SSIM, image grids)")
-    pe.add_argument("run")
-    pe.add_argument("--splits", default="test,novel_pose,novel_view")
-    pe.add_argument("--backend", default=None, choices=["opencl", "torch"])
+    _add_eval(sub)
     args = parser.parse_args(argv)
-    if args.command == "train" and not args.resume and not args.data:
-        parser.error("train: --data is required (unless --resume)")
+    if args.command == "train" and not args.resume and not args.data and args.stage != "2":
+        parser.error("train: --data is required (unless --resume or --stage 2)")
     return {"info": _info, "synth": _synth, "train": _train, "eval": _eval}[args.command](args)
 
 

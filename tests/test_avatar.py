@@ -1,27 +1,42 @@
-"""GaussianAvatar stage 1 on a tiny synthetic subject: training, backend swap, resume, eval."""
+"""GaussianAvatar on a tiny synthetic subject: both stages, backend swap, resume, eval."""
 
 from __future__ import annotations
 
 import json
+import shutil
 
+import numpy as np
 import pytest
 import torch
 
 from gavatar_cl.avatar import AvatarConfig
 from gavatar_cl.data.synth import SynthConfig, generate
 from gavatar_cl.eval import evaluate_run
-from gavatar_cl.train import stage1
-from gavatar_cl.train.stage1 import TrainConfig, TrainingError, train_stage1
+from gavatar_cl.train import (
+    Stage2Config,
+    TrainingError,
+    load_run,
+    stage1,
+    train_stage1,
+    train_stage2,
+)
+from gavatar_cl.train.runs import read_checkpoint
+from gavatar_cl.train.stage1 import TrainConfig
+from gavatar_cl.train.stage2 import read_export
 
 # A small decoder and UV map (2558 Gaussians) so that an iteration takes ~0.1 s here.
 MODEL = dict(query_res=64, feat_channels=16, feat_res=32, mlp_width=32, mlp_depth=3,
-             mlp_skip=2)
+             mlp_skip=2, encoder_width=8, encoder_depth=2)
 
 
 def _cfg(**kw) -> TrainConfig:
     base = dict(epochs=15, backend="opencl", scale_warmup_iters=0, ckpt_every=0)
     base.update(kw)
     return TrainConfig(**base)
+
+
+def _hist(run, stage=1):
+    return json.loads((run / f"history_stage{stage}.json").read_text())["iterations"]
 
 
 @pytest.fixture(scope="module")
@@ -39,29 +54,40 @@ def trained(subject, tmp_path_factory):
     return run, summary
 
 
+@pytest.fixture(scope="module")
+def trained2(trained, tmp_path_factory):
+    run = tmp_path_factory.mktemp("run2") / "run"
+    shutil.copytree(trained[0], run)
+    summary = train_stage2(run, Stage2Config(epochs=5, ckpt_every=0), progress=False)
+    return run, summary
+
+
 def test_loss_falls_and_psnr_rises(trained):
     run, summary = trained
-    hist = json.loads((run / "history.json").read_text())["iterations"]
+    hist = _hist(run)
     assert summary["iterations"] == len(hist) == 90
     first = sum(h["loss"] for h in hist[:6]) / 6
     last = sum(h["loss"] for h in hist[-6:]) / 6
-    # Measured (this machine, OpenCL on PoCL): loss 0.0928 in the first epoch, 0.0530 in the
-    # last; train PSNR 16.47 dB in the first epoch, 18.22 dB in the last (the paper's
-    # schedule cuts the rate x0.1 at epochs 5 and 10, so it plateaus there).
-    assert last < 0.7 * first
+    # Measured (this machine, OpenCL on PoCL): loss 0.0928 in the first epoch, 0.0630 in
+    # the last; train PSNR 16.47 dB in the first epoch, 18.23 dB in the last (the rate falls
+    # x0.1 at epochs 5 and 10, so it plateaus there). The thresholds keep ~2/3 of the gain.
+    assert last < 0.8 * first
     psnr_first = sum(h["psnr"] for h in hist[:6]) / 6
     psnr_last = sum(h["psnr"] for h in hist[-6:]) / 6
-    assert psnr_last > 17.5 and psnr_last > psnr_first + 1.0
-    assert "LPIPS: off" in (run / "train.log").read_text()
+    assert psnr_last > 17.6 and psnr_last > psnr_first + 1.0
+    log = (run / "train.log").read_text()
+    assert "LPIPS: off" in log and "motion refinement off (ground-truth poses)" in log
 
 
 def test_eval_writes_metrics_and_grid(trained):
     run, _ = trained
     for split in ("test", "novel_pose", "novel_view"):
         res = evaluate_run(run, split)
-        assert res["frames"] == 2 and 10 < res["psnr"] < 60 and 0 < res["ssim"] <= 1
-        assert (run / "eval" / f"{split}_grid.png").stat().st_size > 0
-        assert json.loads((run / "eval" / f"{split}.json").read_text())["psnr"] == res["psnr"]
+        assert res["stage"] == 1 and res["frames"] == 2 and 10 < res["psnr"] < 60
+        assert 0 < res["ssim"] <= 1
+        assert (run / "eval" / "stage1" / f"{split}_grid.png").stat().st_size > 0
+        saved = json.loads((run / "eval" / "stage1" / f"{split}.json").read_text())
+        assert saved["psnr"] == res["psnr"]
 
 
 def test_backend_swap_same_curve(subject, tmp_path):
@@ -69,24 +95,25 @@ def test_backend_swap_same_curve(subject, tmp_path):
     for be in ("torch", "opencl"):
         train_stage1(subject, tmp_path / be, _cfg(backend=be), AvatarConfig(**MODEL),
                      progress=False, stop_after=3)
-        hist = json.loads((tmp_path / be / "history.json").read_text())["iterations"]
-        curves[be] = torch.tensor([h["loss"] for h in hist])
+        curves[be] = torch.tensor([h["loss"] for h in _hist(tmp_path / be)])
     assert len(curves["torch"]) == 3
+    # Both backends are float32 with different summation orders (tile blending, per-pixel
+    # reductions): the losses agree to ~1e-6 relative after one step and the Adam steps
+    # amplify that little in 3 iterations; 1e-4 is far below a wrong gradient's effect.
     torch.testing.assert_close(curves["opencl"], curves["torch"], rtol=1e-4, atol=1e-6)
 
 
 def test_resume_reproduces_uninterrupted_run(subject, tmp_path):
     cfg = _cfg(epochs=2, scale_warmup_iters=4)
-    train_stage1(subject, tmp_path / "a", cfg, AvatarConfig(**MODEL), progress=False,
-                 stop_after=9)
-    train_stage1(subject, tmp_path / "b", cfg, AvatarConfig(**MODEL), progress=False,
+    mc = AvatarConfig(**{**MODEL, "motion_refinement": True})  # the pose optimizer too
+    train_stage1(subject, tmp_path / "a", cfg, mc, progress=False, stop_after=9)
+    train_stage1(subject, tmp_path / "b", cfg, mc, progress=False,
                  stop_after=5)  # "killed" mid-epoch, inside the warm-up...
-    train_stage1(None, tmp_path / "b", cfg, AvatarConfig(**MODEL), progress=False,
-                 resume=True, stop_after=9)  # ...and resumed
-    ha, hb = (json.loads((tmp_path / r / "history.json").read_text())["iterations"]
-              for r in "ab")
+    train_stage1(None, tmp_path / "b", cfg, mc, progress=False, resume=True,
+                 stop_after=9)  # ...and resumed
+    ha, hb = _hist(tmp_path / "a"), _hist(tmp_path / "b")
     assert [h["loss"] for h in ha] == [h["loss"] for h in hb]
-    sa, sb = (torch.load(tmp_path / r / "checkpoint.pt", weights_only=False) for r in "ab")
+    sa, sb = (torch.load(tmp_path / r / "stage1.pt", weights_only=False) for r in "ab")
     assert sa["iteration"] == sb["iteration"] == 9
     for k, v in sa["model"].items():
         assert torch.equal(v, sb["model"][k]), k
@@ -94,19 +121,115 @@ def test_resume_reproduces_uninterrupted_run(subject, tmp_path):
 
 def test_nan_loss_stops_with_clear_error(subject, tmp_path, monkeypatch):
     monkeypatch.setattr(stage1, "ssim", lambda a, b: torch.full((a.shape[0],), float("nan")))
-    with pytest.raises(TrainingError, match="iteration 0.*last good checkpoint: none"):
+    with pytest.raises(TrainingError, match="iteration 0.*dssim.*last good checkpoint: none"):
         train_stage1(subject, tmp_path, _cfg(), AvatarConfig(**MODEL), progress=False)
 
 
 def test_corrupt_checkpoint_refused(trained, tmp_path):
     (tmp_path / "config.json").write_text((trained[0] / "config.json").read_text())
-    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    (tmp_path / "stage1.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(TrainingError, match="corrupt"):
-        stage1.load_run(tmp_path)
+        load_run(tmp_path)
 
 
-def test_cli_refuses_stage2(subject, tmp_path, capsys):
+def test_mismatched_checkpoint_refused(trained, tmp_path):
+    shutil.copy(trained[0] / "stage1.pt", tmp_path / "stage1.pt")
+    cfg = json.loads((trained[0] / "config.json").read_text())
+    cfg["model"]["query_res"] = 48  # another model: fewer Gaussians
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(TrainingError, match="Gaussians"):
+        load_run(tmp_path)
+
+
+# -- stage 2 ---------------------------------------------------------------------------------
+def test_stage2_starts_at_stage1(trained):
+    """The encoder's last layer starts at zero: stage 2's first avatar is stage 1's."""
+    model, cfg, subject = load_run(trained[0], stage=1)
+    sp = subject["test"]
+    pose = torch.as_tensor(sp.body_pose, dtype=torch.float32).reshape(len(sp), -1, 3)[:1]
+    trans = torch.as_tensor(sp.trans, dtype=torch.float32)[:1]
+    with torch.no_grad():
+        a = model.posed(pose, trans)
+        model.use_pose_encoder = True
+        b = model.posed(pose, trans)
+    assert b.decoded.pose_features is not None and a.decoded.pose_features is None
+    torch.testing.assert_close(b.means, a.means, rtol=0, atol=1e-6)
+    torch.testing.assert_close(b.decoded.colors[0], a.decoded.colors[0], rtol=0, atol=1e-6)
+
+
+def test_stage2_trains_on_stage1_output(trained, trained2):
+    run, summary = trained2
+    assert summary["stage"] == 2 and summary["iterations"] == 30
+    h1, h2 = _hist(trained[0]), _hist(run, 2)
+    assert "pose_feature" in h2[0] and "scale" in h2[0] and "feature" in h2[0]
+    # Stage 2 starts where stage 1 ended (the same images) and must not get worse.
+    p1 = np.mean([h["psnr"] for h in h1[-6:]])
+    p2 = np.mean([h["psnr"] for h in h2[-6:]])
+    assert p2 > p1 - 0.1
+    ck = read_checkpoint(run / "stage2.pt")
+    assert ck["stage"] == 2
+    # The feature tensor and the poses were frozen.
+    ck1 = read_checkpoint(run / "stage1.pt")
+    for k in ("features", "pose_embed.weight", "trans_embed.weight"):
+        assert torch.equal(ck["model"][k], ck1["model"][k]), k
+    assert not torch.equal(ck["model"]["pose_encoder.out.weight"],
+                           ck1["model"]["pose_encoder.out.weight"])
+
+
+def test_export_has_refined_train_poses_and_test_split(subject, tmp_path):
+    run = tmp_path / "r"
+    mc = AvatarConfig(**{**MODEL, "motion_refinement": True})
+    train_stage1(subject, run, _cfg(epochs=1), mc, progress=False)
+    train_stage2(run, Stage2Config(epochs=1, ckpt_every=0), progress=False, stop_after=1)
+    model, _, subj = load_run(run, stage=1)
+    tr = read_export(run, "train", 6)
+    te = read_export(run, "test", 2)
+    refined = model.pose_embed.weight.detach().view(6, -1, 3)
+    data = torch.as_tensor(subj["train"].body_pose, dtype=torch.float32).view(6, -1, 3)
+    assert torch.equal(tr["pose"], refined) and not torch.equal(refined, data)
+    assert torch.equal(te["pose"], torch.as_tensor(subj["test"].body_pose,
+                                                   dtype=torch.float32).view(2, -1, 3))
+    assert te["pose_maps"].shape == (2, 3, 32, 32)
+    torch.testing.assert_close(te["pose_maps"], model.pose_maps(te["pose"]))
+
+
+def test_stage2_refuses_unfinished_stage1(subject, tmp_path):
+    train_stage1(subject, tmp_path, _cfg(), AvatarConfig(**MODEL), progress=False,
+                 stop_after=2)
+    with pytest.raises(TrainingError, match="stage 1 stopped at iteration 2 of 90"):
+        train_stage2(tmp_path, Stage2Config(epochs=1), progress=False)
+
+
+def test_stage2_resume_reproduces(trained, tmp_path):
+    for r in "ab":
+        shutil.copytree(trained[0], tmp_path / r)
+    c2 = Stage2Config(epochs=2, ckpt_every=0)
+    train_stage2(tmp_path / "a", c2, progress=False)
+    train_stage2(tmp_path / "b", c2, progress=False, stop_after=7)
+    train_stage2(tmp_path / "b", None, progress=False, resume=True)
+    ha, hb = _hist(tmp_path / "a", 2), _hist(tmp_path / "b", 2)
+    assert len(ha) == 12 and [h["loss"] for h in ha] == [h["loss"] for h in hb]
+
+
+def test_eval_after_stage2(trained2):
+    run, _ = trained2
+    res = evaluate_run(run, "novel_pose")
+    assert res["stage"] == 2 and 10 < res["psnr"] < 60
+    assert (run / "eval" / "stage2" / "novel_pose_grid.png").is_file()
+    res1 = evaluate_run(run, "novel_pose", stage=1)
+    assert res1["stage"] == 1 and res1["psnr"] != res["psnr"]
+
+
+def test_cli_stage2_and_resume(trained, tmp_path, capsys):
     from gavatar_cl.cli import main
 
-    assert main(["train", "--data", str(subject), "--out", str(tmp_path), "--stage", "2"]) == 2
-    assert "stage 2" in capsys.readouterr().err
+    run = tmp_path / "run"
+    shutil.copytree(trained[0], run)
+    small = ["--stage2-epochs", "1", "--ckpt-every", "0", "--quiet"]
+    assert main(["train", "--out", str(run), "--stage", "2", *small]) == 0
+    assert "stage 2: 6 iterations" in capsys.readouterr().out
+    # --stage all --resume on a finished run trains nothing more.
+    assert main(["train", "--out", str(run), "--stage", "all", "--resume", *small]) == 0
+    assert "stage" not in capsys.readouterr().out
+    assert main(["eval", str(run), "--splits", "test"]) == 0
+    assert "stage 2 test: PSNR" in capsys.readouterr().out

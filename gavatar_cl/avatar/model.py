@@ -1,24 +1,29 @@
-"""GaussianAvatar's stage-1 model, body-model agnostic.
+"""GaussianAvatar's model, body-model agnostic.
 
-One isotropic Gaussian per valid texel of the body's UV map at the query resolution. A
-learnable feature tensor in UV space, smoothed by three 5x5 convolutions, is sampled at each
-texel; with the texel's UV coordinate it goes through a pointwise MLP whose heads give a
-position offset, one scale and an RGB colour. Opacity is fixed at 1 and rotation is the
-identity (as in the paper). The offset canonical points are skinned with the texel's
-interpolated LBS weights by ``G_posed @ inv(G_canonical)`` and rendered by our rasterizer.
-Per-frame pose and translation embeddings (motion refinement) are initialised from the data.
+One Gaussian per valid texel of the body's UV map at the query resolution. A learnable
+feature tensor in UV space, smoothed by three 5x5 convolutions, is sampled at each texel;
+with the texel's UV coordinate it goes through a pointwise MLP whose heads give a position
+offset, a scale and an RGB colour. By default, as in the paper, the scale is isotropic, the
+opacity fixed at 1 and the rotation the identity; ``anisotropic`` adds three scales and a
+rotation, ``learn_opacity`` an opacity head. The offset canonical points are skinned with
+the texel's interpolated LBS weights by ``G_posed @ inv(G_canonical)`` and rendered by our
+rasterizer. Per-frame pose and translation embeddings (motion refinement) start at the
+data's values. Stage 2 adds :class:`PoseEncoder` over the posed body's UV position map,
+whose output is added to the feature tensor.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gavatar_cl.avatar.pose_encoder import PoseEncoder
 from gavatar_cl.body import kinematics
 from gavatar_cl.body.model import BodyModel
 from gavatar_cl.body.uv import sample_uv
@@ -33,20 +38,39 @@ class AvatarConfig:
 
     query_res: int = 128  #: UV query resolution: one Gaussian per valid texel
     feat_channels: int = 64  #: C of the feature tensor
-    feat_res: int = 128  #: R of the feature tensor [C, R, R]
+    feat_res: int = 128  #: R of the feature tensor [C, R, R] and of the pose map
     mlp_width: int = 128
     mlp_depth: int = 8
     mlp_skip: int = 5  #: layer that receives the input again (ignored when >= depth)
     offset_scale: float = 0.02  #: the paper's x0.02 on the offset head
     #: the scale head's sigmoid spans (0, scale_max_texels) texel spacings of the query map
     scale_max_texels: float = 2.0
-    motion_refinement: bool = True
+    #: refine per-frame poses in stage 1; None: decided by the data (off for ground truth)
+    motion_refinement: bool | None = None
+    anisotropic: bool = False  #: three scales and a rotation per Gaussian (paper: one scale)
+    learn_opacity: bool = False  #: an opacity head (paper: opacity 1)
+    encoder_width: int = 16  #: stage 2's UNet channels at full resolution
+    encoder_depth: int = 3  #: its down-sampling levels
 
 
 class Decoded(NamedTuple):
-    offsets: torch.Tensor  #: [M, 3] canonical position offsets (already x offset_scale)
-    scales: torch.Tensor  #: [M, 1] isotropic scales (metres)
-    colors: torch.Tensor  #: [M, 3] RGB in (0, 1)
+    """Per-Gaussian attributes; the leading dimension is 1 when they are pose-independent
+    (stage 1) and the batch otherwise (stage 2)."""
+
+    offsets: torch.Tensor  #: [B', M, 3] canonical position offsets (already x offset_scale)
+    scales: torch.Tensor  #: [B', M, 1] isotropic or [B', M, 3] scales (metres)
+    colors: torch.Tensor  #: [B', M, 3] RGB in (0, 1)
+    rotations: torch.Tensor | None  #: [B', M, 4] canonical unit quaternions (w, x, y, z)
+    opacities: torch.Tensor | None  #: [B', M, 1] in (0, 1); None: fixed at 1
+    pose_features: torch.Tensor | None  #: [B, C, R, R] the encoder's output (stage 2)
+
+
+class Posed(NamedTuple):
+    """Gaussians of a batch of poses, in world space."""
+
+    means: torch.Tensor  #: [B, M, 3]
+    rotations: torch.Tensor | None  #: [B, M, 4] (anisotropic only)
+    decoded: Decoded
 
 
 class Rendered(NamedTuple):
@@ -88,13 +112,16 @@ def _texel_area_spacing(points: torch.Tensor, body: BodyModel, verts: torch.Tens
 
 
 class AvatarModel(nn.Module):
-    """Stage-1 GaussianAvatar for one body model and one training sequence.
+    """GaussianAvatar for one body model and one training sequence.
 
     Args:
         body: the body model (needs a UV layout).
         config: model options.
         train_pose: [N, J, 3] axis-angle per training frame (initial pose embeddings).
         train_trans: [N, 3] translation per training frame.
+
+    ``use_pose_encoder`` (False after construction) switches stage 2 on: the decoder then
+    sees ``features + encoder(position map)`` of each frame's pose.
     """
 
     def __init__(self, body: BodyModel, config: AvatarConfig, train_pose: torch.Tensor,
@@ -102,6 +129,7 @@ class AvatarModel(nn.Module):
         super().__init__()
         self.body = body.to(torch.float32)
         self.config = config
+        self.use_pose_encoder = False
         b = self.body
         # Canonical pose: the body's named canonical pose; points sampled on that mesh.
         can_rot = kinematics.axis_angle_to_matrix(b.canonical_pose[None])
@@ -117,13 +145,26 @@ class AvatarModel(nn.Module):
                           1 - (s.texels[:, 0].float() + 0.5) / h), -1)
         self.register_buffer("texel_uv", uv)
         self.spacing = _texel_area_spacing(s.points, b, can_verts)
-        c, r = config.feat_channels, config.feat_res
+        # The pose map's texels: which face and barycentric point each valid texel samples.
+        r = config.feat_res
+        m = sample_uv(b, r)
+        self.register_buffer("map_tri", b.faces[m.face].long())
+        self.register_buffer("map_bary", m.bary.float())
+        self.register_buffer("map_index", (m.texels[:, 0] * r + m.texels[:, 1]).long())
+        c = config.feat_channels
         self.features = nn.Parameter(torch.randn(1, c, r, r) * 0.01)
         self.convs = nn.Sequential(
             nn.Conv2d(c, c, 5, padding=2), nn.ReLU(),
             nn.Conv2d(c, c, 5, padding=2), nn.ReLU(),
             nn.Conv2d(c, c, 5, padding=2))
-        self.mlp = PointMLP(c + 2, config.mlp_width, config.mlp_depth, config.mlp_skip, 7)
+        self.heads = {"offset": 3, "scale": 3 if config.anisotropic else 1, "color": 3}
+        if config.anisotropic:
+            self.heads["rotation"] = 4
+        if config.learn_opacity:
+            self.heads["opacity"] = 1
+        self.mlp = PointMLP(c + 2, config.mlp_width, config.mlp_depth, config.mlp_skip,
+                            sum(self.heads.values()))
+        self.pose_encoder = PoseEncoder(c, config.encoder_width, config.encoder_depth)
         # Sparse embeddings, so that an optimizer (SparseAdam) moves only the frames of the
         # batch: dense Adam would keep moving every other frame's pose on stale momentum.
         n, j = train_pose.shape[0], b.num_joints
@@ -132,32 +173,65 @@ class AvatarModel(nn.Module):
         with torch.no_grad():
             self.pose_embed.weight.copy_(train_pose.float().reshape(n, j * 3))
             self.trans_embed.weight.copy_(train_trans.float())
-        self.pose_embed.weight.requires_grad_(config.motion_refinement)
-        self.trans_embed.weight.requires_grad_(config.motion_refinement)
+        self.pose_embed.weight.requires_grad_(bool(config.motion_refinement))
+        self.trans_embed.weight.requires_grad_(bool(config.motion_refinement))
 
     @property
     def num_gaussians(self) -> int:
         return int(self.canonical_points.shape[0])
 
     def network_parameters(self) -> list[nn.Parameter]:
+        """The decoder's parameters (convolutions and MLP)."""
         return list(self.convs.parameters()) + list(self.mlp.parameters())
 
-    def decode(self, warmup: bool = False) -> Decoded:
-        """Per-Gaussian offsets, scales and colours. ``warmup`` fixes the scale at one texel
-        spacing (the scale head is still evaluated, so the graph has the same shape)."""
-        feat = self.convs(self.features)
+    def frame_pose(self, frames) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pose [B, J, 3], trans [B, 3]) of training frames: the (refined) embeddings."""
+        frames = torch.as_tensor(frames, dtype=torch.long)
+        return self.pose_embed(frames).view(len(frames), -1, 3), self.trans_embed(frames)
+
+    def pose_maps(self, pose: torch.Tensor) -> torch.Tensor:
+        """Posed UV position maps [B, 3, R, R] of poses [B, J, 3]: the posed body surface at
+        each texel, without the root translation (where the body stands is not its pose);
+        zero off the UV islands."""
+        b = self.body
+        rot = kinematics.axis_angle_to_matrix(pose.float())
+        verts = b.pose(rot, backend="torch").vertices  # [B, V, 3]
+        pts = (verts[:, self.map_tri] * self.map_bary[None, :, :, None]).sum(2)
+        r = self.config.feat_res
+        out = pts.new_zeros(pts.shape[0], r * r, 3).index_copy(1, self.map_index, pts)
+        return out.view(-1, r, r, 3).permute(0, 3, 1, 2).contiguous()
+
+    def decode(self, warmup: bool = False, pose_maps: torch.Tensor | None = None) -> Decoded:
+        """Per-Gaussian attributes. ``warmup`` fixes the scale at one texel spacing (the
+        head is still evaluated, so the graph has the same shape). ``pose_maps``
+        [B, 3, R, R] (stage 2) adds the pose encoder's features."""
+        pose_feat = None
+        feat = self.features
+        if pose_maps is not None:
+            pose_feat = self.pose_encoder(pose_maps)
+            feat = feat + pose_feat
+        feat = self.convs(feat)
         # grid_sample's y runs down the rows, and v = 1 is row 0.
         u, v = self.texel_uv[:, 0], self.texel_uv[:, 1]
         grid = torch.stack((u * 2 - 1, (1 - v) * 2 - 1), -1).view(1, 1, -1, 2)
-        f = F.grid_sample(feat, grid, mode="bilinear", align_corners=False)[0, :, 0].T
-        out = self.mlp(torch.cat([f, self.texel_uv], -1))
-        offsets = out[:, :3] * self.config.offset_scale
+        grid = grid.expand(feat.shape[0], -1, -1, -1)
+        f = F.grid_sample(feat, grid, mode="bilinear", align_corners=False)[:, :, 0]
+        f = f.transpose(1, 2)  # [B', M, C]
+        uv = self.texel_uv[None].expand(f.shape[0], -1, -1)
+        out = self.mlp(torch.cat([f, uv], -1))
+        parts = dict(zip(self.heads, out.split(list(self.heads.values()), -1), strict=True))
+        offsets = parts["offset"] * self.config.offset_scale
         smax = self.config.scale_max_texels * self.spacing
-        scales = torch.sigmoid(out[:, 3:4]) * smax
+        scales = torch.sigmoid(parts["scale"]) * smax
         if warmup:
             scales = scales * 0 + self.spacing
-        colors = torch.sigmoid(out[:, 4:7])
-        return Decoded(offsets, scales, colors)
+        colors = torch.sigmoid(parts["color"])
+        rot = None
+        if "rotation" in parts:  # identity at a zero output, so training starts isotropic-like
+            q = parts["rotation"] + parts["rotation"].new_tensor([1.0, 0, 0, 0])
+            rot = F.normalize(q, dim=-1)
+        opac = torch.sigmoid(parts["opacity"]) if "opacity" in parts else None
+        return Decoded(offsets, scales, colors, rot, opac, pose_feat)
 
     def joint_transforms(self, pose: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
         """[B, J, 4, 4] canonical -> posed transforms ``G_posed @ inv(G_canonical)``."""
@@ -165,38 +239,68 @@ class AvatarModel(nn.Module):
         fk = kinematics.forward_kinematics(rot, self.body.rest_joints, self.body.parents, trans)
         return fk.transforms @ self.inv_canonical
 
+    def posed(self, pose: torch.Tensor, trans: torch.Tensor, *, backend: str | None = None,
+              warmup: bool = False, pose_maps: torch.Tensor | None = None,
+              timings: dict | None = None) -> Posed:
+        """The avatar's Gaussians in poses [B, J, 3] with translations [B, 3].
+
+        In stage 2 the position maps of ``pose`` are computed unless given."""
+        t0 = time.perf_counter()
+        if self.use_pose_encoder and pose_maps is None:
+            with torch.no_grad():
+                pose_maps = self.pose_maps(pose)
+        dec = self.decode(warmup, pose_maps if self.use_pose_encoder else None)
+        t1 = time.perf_counter()
+        tf = self.joint_transforms(pose.float(), trans.float())
+        pts = self.canonical_points + dec.offsets  # [B', M, 3]
+        means, rots = [], []
+        for i in range(pts.shape[0]):  # stage 2: each frame its own canonical points
+            sel = tf if pts.shape[0] == 1 else tf[i:i + 1]
+            out = lbs(pts[i], self.weights_idx, self.skin_weights, sel,
+                      rotations=None if dec.rotations is None else dec.rotations[i],
+                      backend=backend)
+            if dec.rotations is None:
+                means.append(out)
+            else:
+                means.append(out[0])
+                rots.append(out[1])
+        t2 = time.perf_counter()
+        if timings is not None:
+            timings.update(network=t1 - t0, skinning=t2 - t1)
+        return Posed(torch.cat(means), torch.cat(rots) if rots else None, dec)
+
     def render(self, frames: torch.Tensor | None, K: torch.Tensor, extrinsics: torch.Tensor,
                width: int, height: int, *, pose: torch.Tensor | None = None,
                trans: torch.Tensor | None = None, backend: str | None = None,
-               warmup: bool = False, bg=(1.0, 1.0, 1.0)) -> Rendered:
+               warmup: bool = False, bg=(1.0, 1.0, 1.0),
+               pose_maps: torch.Tensor | None = None) -> Rendered:
         """Render frames: training frames by index (``frames``, using the pose embeddings) or
         any poses (``pose`` [B, J, 3], ``trans`` [B, 3]).
 
         Args:
             K: [3, 3] intrinsics at the render size; extrinsics: [4, 4] or [B, 4, 4].
             backend: "opencl" or "torch" for skinning and rasterization.
+            pose_maps: stage 2's position maps of the poses (computed when None).
         """
-        import time
-
-        t0 = time.perf_counter()
-        dec = self.decode(warmup)
-        t1 = time.perf_counter()
         if pose is None:
-            frames = torch.as_tensor(frames, dtype=torch.long)
-            pose = self.pose_embed(frames).view(len(frames), -1, 3)
-            trans = self.trans_embed(frames)
-        tf = self.joint_transforms(pose.float(), trans.float())
-        pts = self.canonical_points + dec.offsets
-        posed = lbs(pts, self.weights_idx, self.skin_weights, tf, backend=backend)
+            pose, trans = self.frame_pose(frames)
+        timings: dict = {}
+        p = self.posed(pose, trans, backend=backend, warmup=warmup, pose_maps=pose_maps,
+                       timings=timings)
         t2 = time.perf_counter()
-        ext = extrinsics if extrinsics.ndim == 3 else extrinsics[None].expand(len(posed), 4, 4)
+        b = p.means.shape[0]
+        ext = extrinsics if extrinsics.ndim == 3 else extrinsics[None].expand(b, 4, 4)
+        dec = p.decoded
         imgs = []
-        for i in range(posed.shape[0]):
-            st = settings_from_K(ext[i], K, width, height, bg=bg, fixed_opacity=1.0)
-            img, _, _ = rasterize_gaussians(posed[i].contiguous(), None, None, None,
-                                            dec.colors, dec.scales, None, None, st,
-                                            backend=backend)
+        for i in range(b):
+            j = 0 if dec.colors.shape[0] == 1 else i
+            st = settings_from_K(ext[i], K, width, height, bg=bg,
+                                 fixed_opacity=None if dec.opacities is not None else 1.0)
+            img, _, _ = rasterize_gaussians(
+                p.means[i].contiguous(), None,
+                None if dec.opacities is None else dec.opacities[j], None, dec.colors[j],
+                dec.scales[j], None if p.rotations is None else p.rotations[i], None, st,
+                backend=backend)
             imgs.append(img)
-        t3 = time.perf_counter()
-        return Rendered(torch.stack(imgs), dec,
-                        {"network": t1 - t0, "skinning": t2 - t1, "rasterize": t3 - t2})
+        timings["rasterize"] = time.perf_counter() - t2
+        return Rendered(torch.stack(imgs), dec, timings)

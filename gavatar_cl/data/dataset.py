@@ -37,7 +37,8 @@ Poses follow :meth:`gavatar_cl.body.BodyModel.pose`: for the synthetic subject,
 ``metadata.json`` (optional for People-Snapshot data, which is then taken as SMPL):
 ``format`` ("gavatar_cl.subject"), ``format_version``, ``body_model`` (``name``: "anny" or
 "smpl"; for Anny its version, ``phenotype``, ``up_axis`` and ``joint_names``),
-``pose_file``, ``image_size`` [H, W], ``splits`` {name: frame count}, and for synthetic
+``pose_file``, ``poses`` ("ground truth" for synthetic subjects: motion refinement is then
+off by default), ``image_size`` [H, W], ``splits`` {name: frame count}, and for synthetic
 subjects ``texture``, ``background``, ``lighting``, ``floor_height`` and ``generator``
 (every option of ``gavatar synth``, so the subject can be made again byte for byte).
 
@@ -140,6 +141,14 @@ class Subject:
 
     def __getitem__(self, split: str) -> Split:
         return self.splits[split]
+
+    @property
+    def poses_exact(self) -> bool:
+        """True when the poses are ground truth (synthetic subjects), so motion refinement
+        has nothing to correct; False for poses estimated from a video."""
+        gen = self.metadata.get("generator") or {}
+        return self.metadata.get("poses") == "ground truth" or \
+            gen.get("name") == "gavatar_cl.data.synth"
 
     def body_model(self, smpl_path: str | os.PathLike | None = None, **kwargs):
         """The body model the poses are for: Anny at the recorded phenotype, or SMPL from

@@ -59,6 +59,10 @@ def write_json(path: str | os.PathLike, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def read_json(path: str | os.PathLike):
+    return json.loads(Path(path).read_text())
+
+
 def png_bytes(image: np.ndarray) -> bytes:
     """PNG bytes of an RGB [H, W, 3] or grey [H, W] uint8 image (OpenCV stores BGR)."""
     img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image

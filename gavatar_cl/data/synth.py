@@ -108,6 +108,7 @@ def _metadata(cfg: SynthConfig, body, counts: dict[str, int]) -> dict:
                        "phenotype": body.extras["phenotype"], "up_axis": body.up_axis,
                        "joint_names": list(body.joint_names), "num_betas": 0},
         "pose_file": POSE_FILE,
+        "poses": "ground truth",  # the rendered meshes' own poses: nothing to refine
         "image_size": [cfg.size, cfg.size],
         "splits": counts,
         "texture": "texture.png",

@@ -61,52 +61,80 @@ def write_grid(path: str | os.PathLike, truth: torch.Tensor, render: torch.Tenso
 @torch.no_grad()
 def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | None = None,
                  data: str | os.PathLike | None = None, grid: bool = True,
-                 max_frames: int | None = None) -> dict:
+                 max_frames: int | None = None, stage: int | None = None,
+                 lpips_weights: str | None = None) -> dict:
     """Render a trained run's avatar for every frame of ``split`` (test / novel_pose /
     novel_view / train) with the split's poses and cameras, and compare with the images.
 
     The train split uses the refined per-frame poses; other splits use the data's poses.
-    Returns {"split", "frames", "psnr", "ssim", "psnr_per_frame"}; writes
-    ``RUN/eval/{split}.json`` and ``RUN/eval/{split}_grid.png``.
+    ``stage`` 1 or 2 (None: the latest trained); stage 2 feeds each frame's own pose to the
+    pose encoder. ``lpips_weights``: a local LPIPS file adds LPIPS (inputs normalised to
+    [-1, 1] as LPIPS expects). Returns {"split", "stage", "frames", "psnr", "ssim",
+    ["lpips",] "psnr_per_frame"}; writes ``RUN/eval/stage{N}/{split}.json`` and
+    ``{split}_grid.png``.
     """
-    from gavatar_cl.train.stage1 import load_run, split_tensors
+    from gavatar_cl.train.runs import load_run, split_tensors
 
     run = Path(run)
-    model, cfg, subject = load_run(run, data=data)
+    model, cfg, subject = load_run(run, data=data, stage=stage)
+    stage = cfg["stage"]
     size = cfg["image_size"]
+    if split not in subject.splits:
+        raise ValueError(f"split {split!r}: the subject has {sorted(subject.splits)}")
     sp = subject[split]
     images, K, ext, pose, trans = split_tensors(sp, size, model.body.num_joints)
+    if split == "train":
+        pose, trans = model.frame_pose(torch.arange(len(sp)))
     n = len(sp) if max_frames is None else min(len(sp), max_frames)
     be = backend or cfg["backend"]
     renders = []
     for i in range(n):
         e = ext[i] if ext.ndim == 3 else ext
-        if split == "train":
-            out = model.render(torch.tensor([i]), K, e, size, size, backend=be)
-        else:
-            out = model.render(None, K, e, size, size, pose=pose[i:i + 1],
-                               trans=trans[i:i + 1], backend=be)
+        out = model.render(None, K, e, size, size, pose=pose[i:i + 1], trans=trans[i:i + 1],
+                           backend=be)
         renders.append(out.images[0].clamp(0, 1))
     ren = torch.stack(renders)
     gt = images[:n]
     p, s = psnr(ren, gt), ssim(ren, gt)
-    res = {"split": split, "frames": n, "psnr": float(p.mean()), "ssim": float(s.mean()),
-           "psnr_per_frame": [round(float(x), 3) for x in p]}
-    io.write_json(run / "eval" / f"{split}.json", res)
+    res = {"split": split, "stage": stage, "frames": n, "psnr": float(p.mean()),
+           "ssim": float(s.mean()), "psnr_per_frame": [round(float(x), 3) for x in p]}
+    if lpips_weights:
+        from gavatar_cl.eval.lpips import LPIPS
+
+        net = LPIPS.from_file(lpips_weights).eval()
+        res["lpips"] = float(torch.cat([net(ren[i:i + 8], gt[i:i + 8])
+                                        for i in range(0, n, 8)]).mean())
+    folder = run / "eval" / f"stage{stage}"
+    io.write_json(folder / f"{split}.json", res)
     if grid:
         idx = torch.linspace(0, n - 1, min(4, n)).round().long()
-        write_grid(run / "eval" / f"{split}_grid.png", gt[idx], ren[idx])
+        write_grid(folder / f"{split}_grid.png", gt[idx], ren[idx])
     return res
 
 
-def main_eval(run: str, splits: list[str], backend: str | None = None) -> dict:
-    """Evaluate ``run`` on each split; print and return {split: metrics}."""
+def main_eval(run: str, splits: list[str] | None = None, backend: str | None = None,
+              stage: int | None = None, lpips_weights: str | None = None,
+              quiet: bool = False) -> dict:
+    """Evaluate ``run`` on each split (default: every split of the subject but train);
+    print and return {split: metrics}; writes ``RUN/eval/stage{N}/metrics.json``."""
+    from gavatar_cl.train.runs import latest_stage, read_config
+
+    if stage is None:
+        stage = latest_stage(run)
+    if splits is None:
+        from gavatar_cl.data import load_subject
+
+        subj = load_subject(read_config(run)["data"], check_images=False)
+        splits = [s for s in subj.splits if s != "train"]
     out = {}
     for s in splits:
-        r = evaluate_run(run, s, backend=backend)
+        r = evaluate_run(run, s, backend=backend, stage=stage, lpips_weights=lpips_weights)
         out[s] = r
-        print(f"{s}: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.4f} ({r['frames']} frames)")
-    io.write_json(Path(run) / "eval" / "metrics.json",
-                  {k: {"psnr": v["psnr"], "ssim": v["ssim"], "frames": v["frames"]}
+        if not quiet:
+            extra = f", LPIPS {r['lpips']:.4f}" if "lpips" in r else ""
+            print(f"stage {stage} {s}: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.4f}{extra} "
+                  f"({r['frames']} frames)")
+    io.write_json(Path(run) / "eval" / f"stage{stage}" / "metrics.json",
+                  {k: {m: v[m] for m in ("psnr", "ssim", "lpips", "frames") if m in v}
                    for k, v in out.items()})
     return json.loads(json.dumps(out))

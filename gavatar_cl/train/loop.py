@@ -1,0 +1,146 @@
+"""The training loop both stages share: epochs of shuffled frames, the weighted loss, the NaN
+stop, per-epoch learning-rate steps, checkpoints and exact resume, logs and history."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gavatar_cl.data import io
+from gavatar_cl.eval.metrics import psnr
+from gavatar_cl.train.runs import Log, TrainingError, read_checkpoint, write_checkpoint
+
+#: One iteration: (frame indices, iteration, epoch) -> (prediction [B,3,H,W], truth,
+#: {term: (weight, value)}, {phase: seconds}).
+StepFn = Callable[[torch.Tensor, int, int], tuple]
+
+
+@dataclasses.dataclass
+class Optim:
+    """An optimizer with its per-epoch scheduler, saved under ``name``."""
+
+    name: str
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+
+
+def milestones(epochs: int) -> list[int]:
+    """The paper's x0.1 steps at epochs 66 and 133 of 200, scaled to ``epochs``."""
+    return sorted({max(1, round(epochs * 66 / 200)), max(1, round(epochs * 133 / 200))})
+
+
+def _perm(seed: int, epoch: int, n: int) -> torch.Tensor:
+    # Each epoch's frame order depends only on (seed, epoch): a resumed run sees the same one.
+    g = torch.Generator().manual_seed(seed * 100003 + epoch)
+    return torch.randperm(n, generator=g)
+
+
+def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs: int,
+        batch_size: int, seed: int, ckpt_every: int, optims: list[Optim], step: StepFn,
+        ckpt: Path, history_file: Path, log: Log, resume: bool, progress: bool,
+        stop_after: int | None, extra_state: dict | None = None) -> dict:
+    """Run (or resume) one stage. Returns a summary dict; raises :class:`TrainingError` on
+    a non-finite loss, naming the iteration and the last good checkpoint."""
+    from tqdm import tqdm
+
+    iters_per_epoch = -(-n_frames // batch_size)
+    total = epochs * iters_per_epoch
+    it, history = 0, []
+    if resume and ckpt.is_file():
+        ck = read_checkpoint(ckpt, model, stage)
+        model.load_state_dict(ck["model"])
+        for o in optims:
+            o.optimizer.load_state_dict(ck["optimizers"][o.name])
+            if o.scheduler is not None:
+                o.scheduler.load_state_dict(ck["schedulers"][o.name])
+        torch.set_rng_state(ck["rng"])
+        it = ck["iteration"]
+        if history_file.is_file():
+            history = io.read_json(history_file)["iterations"][:it]
+        log(f"stage {stage}: resumed at iteration {it} from {ckpt}")
+    last_good = ckpt if resume and ckpt.is_file() else None
+
+    def save(iteration: int) -> None:
+        nonlocal last_good
+        from gavatar_cl.train.runs import model_config_dict
+
+        write_checkpoint(ckpt, {
+            "stage": stage, "iteration": iteration, "total_iterations": total,
+            "model": model.state_dict(),
+            "optimizers": {o.name: o.optimizer.state_dict() for o in optims},
+            "schedulers": {o.name: o.scheduler.state_dict() for o in optims if o.scheduler},
+            "rng": torch.get_rng_state(), "body": model.body.name,
+            "num_gaussians": model.num_gaussians,
+            "model_config": model_config_dict(model.config), **(extra_state or {})})
+        io.write_json(history_file, {"stage": stage, "iterations_per_epoch": iters_per_epoch,
+                                     "iterations": history})
+        last_good = ckpt
+
+    stop = total if stop_after is None else min(total, stop_after)
+    bar = tqdm(total=total, initial=it, disable=not progress, desc=f"stage {stage}",
+               dynamic_ncols=True)
+    t_start = time.perf_counter()
+    try:
+        while it < stop:
+            epoch, k = divmod(it, iters_per_epoch)
+            idx = _perm(seed, epoch, n_frames)[k * batch_size:(k + 1) * batch_size]
+            model.train()
+            t0 = time.perf_counter()
+            pred, gt, terms, timings = step(idx, it, epoch)
+            loss = sum(w * v for w, v in terms.values() if w)
+            t1 = time.perf_counter()
+            if not bool(torch.isfinite(loss)):
+                bad = [k for k, (_, v) in terms.items() if not bool(torch.isfinite(v))]
+                raise TrainingError(
+                    f"stage {stage}: loss is {loss.item()} at iteration {it} (epoch {epoch}; "
+                    f"non-finite terms: {', '.join(bad) or 'none'}); last good checkpoint: "
+                    f"{last_good or 'none written yet'}. Likely causes: a learning rate too "
+                    f"high, or a frame whose pose puts the body behind the camera")
+            for o in optims:
+                o.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            t2 = time.perf_counter()
+            for o in optims:
+                o.optimizer.step()
+            t3 = time.perf_counter()
+            it += 1
+            if it % iters_per_epoch == 0:
+                for o in optims:  # per epoch, not per iteration (the original's defect)
+                    if o.scheduler is not None:
+                        o.scheduler.step()
+            with torch.no_grad():
+                p = float(psnr(pred.detach().clamp(0, 1), gt).mean())
+            rec = {"iteration": it, "epoch": epoch, "loss": loss.item(),
+                   **{k: float(v.detach()) for k, (_, v) in terms.items()}, "psnr": p,
+                   "time": {**timings, "loss": t1 - t0 - sum(timings.values()),
+                            "backward": t2 - t1, "optimizer": t3 - t2, "total": t3 - t0}}
+            history.append(rec)
+            bar.set_postfix(loss=f"{loss.item():.4f}", psnr=f"{p:.2f}")
+            bar.update(1)
+            if it % iters_per_epoch == 0 or it == stop:
+                ep = [h for h in history if h["epoch"] == epoch]
+                lr = optims[0].optimizer.param_groups[0]["lr"]
+                log(f"stage {stage} epoch {epoch + 1}/{epochs} iter {it}: loss "
+                    f"{np.mean([h['loss'] for h in ep]):.5f} PSNR "
+                    f"{np.mean([h['psnr'] for h in ep]):.2f} dB, "
+                    f"{np.mean([h['time']['total'] for h in ep]):.3f} s/iter, lr {lr:.2e}")
+            if ckpt_every and it % ckpt_every == 0 and it < stop:
+                save(it)
+    finally:
+        bar.close()
+    save(it)
+    wall = time.perf_counter() - t_start
+    log(f"stage {stage}: checkpoint {ckpt} at iteration {it}/{total} ({wall:.1f} s this "
+        f"session)")
+    recent = history[-min(len(history), 20):]
+    phases = {k: float(np.median([h["time"][k] for h in recent])) for k in recent[0]["time"]} \
+        if recent else {}
+    return {"stage": stage, "iterations": it, "total_iterations": total,
+            "loss": history[-1]["loss"] if history else None,
+            "psnr": history[-1]["psnr"] if history else None, "seconds": wall,
+            "time_per_iteration": phases, "num_gaussians": model.num_gaussians}

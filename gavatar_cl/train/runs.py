@@ -1,0 +1,167 @@
+"""Run folders: configuration, checkpoints, logs, and loading a trained avatar.
+
+A run folder holds::
+
+    config.json            data folder, image size, backend, model and per-stage options
+    train.log              plain-text log of both stages
+    stage1.pt, stage2.pt   checkpoints (model, optimizers, schedulers, RNG, position),
+                           written atomically every N iterations and at the end of a stage
+    history_stage1.json    per-iteration losses, PSNR and phase timings (and stage 2's)
+    export/                the between-stage export: poses and position maps per split
+    eval/stage1, stage2    metrics JSON and image grids (``gavatar eval``)
+    animate/               rendered motions (``gavatar animate``)
+"""
+
+from __future__ import annotations
+
+import io as _io
+import json
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from gavatar_cl.avatar.model import AvatarConfig, AvatarModel
+from gavatar_cl.data import io, load_subject
+
+FORMAT = "gavatar-run-v1"
+
+
+class TrainingError(RuntimeError):
+    """Training or loading cannot go on (NaN loss, bad checkpoint); the message says why."""
+
+
+def checkpoint_path(run: str | os.PathLike, stage: int) -> Path:
+    return Path(run) / f"stage{stage}.pt"
+
+
+def history_path(run: str | os.PathLike, stage: int) -> Path:
+    return Path(run) / f"history_stage{stage}.json"
+
+
+def read_config(run: str | os.PathLike) -> dict:
+    run = Path(run)
+    try:
+        return json.loads((run / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise TrainingError(f"{run}: not a training run (config.json: {exc})") from None
+
+
+def split_tensors(split, size: int, num_joints: int):
+    """(images [N,3,S,S] in [0,1], K [3,3] at size S, extrinsics [4,4] or [N,4,4],
+    pose [N,J,3], trans [N,3]) of a dataset split, resized to ``size``."""
+    h, w = split.image_size
+    imgs = split.images()
+    if (h, w) != (size, size):
+        imgs = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
+                         for im in imgs])
+    images = torch.from_numpy(imgs).float().permute(0, 3, 1, 2) / 255
+    K = torch.as_tensor(split.intrinsic, dtype=torch.float64).clone()
+    K[0] *= size / w
+    K[1] *= size / h
+    ext = torch.as_tensor(split.extrinsics, dtype=torch.float64)
+    if ext.ndim == 3 and (ext.shape[0] == 1 or bool((ext == ext[:1]).all())):
+        ext = ext[0]  # a static camera
+    pose = torch.as_tensor(split.body_pose, dtype=torch.float32).reshape(len(split), -1, 3)
+    if pose.shape[1] != num_joints:
+        raise TrainingError(f"{split.folder}: poses have {pose.shape[1]} joints, the body "
+                            f"model has {num_joints}")
+    trans = torch.as_tensor(split.trans, dtype=torch.float32)
+    return images, K, ext, pose, trans
+
+
+def _body(subject):
+    if subject.body_model_name == "anny":
+        return subject.body_model(shape_space=False)
+    return subject.body_model()
+
+
+def build_model(subject, model_cfg: AvatarConfig) -> AvatarModel:
+    """A fresh model for ``subject`` (its body model and training poses)."""
+    body = _body(subject)
+    tr = subject["train"]
+    pose = torch.as_tensor(tr.body_pose, dtype=torch.float32).reshape(len(tr), -1, 3)
+    trans = torch.as_tensor(tr.trans, dtype=torch.float32)
+    return AvatarModel(body, model_cfg, pose, trans)
+
+
+def read_checkpoint(path: Path, model: AvatarModel | None = None, stage: int | None = None) -> dict:
+    """Read and check a checkpoint: refuses a corrupt file, another format, another stage,
+    or (given ``model``) another body model, Gaussian count or model configuration."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise TrainingError(f"{path}: no checkpoint") from None
+    except Exception as exc:  # a truncated or foreign file
+        raise TrainingError(f"{path}: corrupt or unreadable checkpoint ({exc})") from None
+    if not isinstance(ck, dict) or ck.get("format") != FORMAT:
+        raise TrainingError(f"{path}: not a {FORMAT} checkpoint")
+    if stage is not None and ck.get("stage") != stage:
+        raise TrainingError(f"{path}: a stage-{ck.get('stage')} checkpoint, expected stage {stage}")
+    if model is not None:
+        if ck["body"] != model.body.name or ck["num_gaussians"] != model.num_gaussians:
+            raise TrainingError(f"{path}: made for body {ck['body']!r} with "
+                                f"{ck['num_gaussians']} Gaussians; this data and configuration "
+                                f"give {model.body.name!r} with {model.num_gaussians}")
+        if ck.get("model_config") != model_config_dict(model.config):
+            raise TrainingError(f"{path}: made with model options {ck.get('model_config')}, "
+                                f"not {model_config_dict(model.config)}")
+    return ck
+
+
+def model_config_dict(cfg: AvatarConfig) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(cfg)
+
+
+def write_checkpoint(path: Path, state: dict) -> None:
+    buf = _io.BytesIO()
+    torch.save({"format": FORMAT, **state}, buf)
+    io.write_bytes(path, buf.getvalue())  # atomic: temp file + os.replace
+
+
+def latest_stage(run: str | os.PathLike) -> int | None:
+    """The highest stage with a checkpoint in ``run`` (None: none)."""
+    for s in (2, 1):
+        if checkpoint_path(run, s).is_file():
+            return s
+    return None
+
+
+def load_run(run: str | os.PathLike, data: str | os.PathLike | None = None,
+             stage: int | None = None) -> tuple[AvatarModel, dict, object]:
+    """(model with a checkpoint's weights, in eval mode; config dict; subject) of a run.
+
+    Args:
+        data: the subject folder, if it moved since training.
+        stage: 1 or 2; None for the latest stage trained.
+    """
+    run = Path(run)
+    cfg = read_config(run)
+    if stage is None:
+        stage = latest_stage(run)
+        if stage is None:
+            raise TrainingError(f"{run}: no checkpoint (stage1.pt or stage2.pt)")
+    subject = load_subject(data or cfg["data"])
+    model = build_model(subject, AvatarConfig(**cfg["model"]))
+    ck = read_checkpoint(checkpoint_path(run, stage), model, stage)
+    model.load_state_dict(ck["model"])
+    model.use_pose_encoder = stage == 2
+    model.eval()
+    cfg = {**cfg, "stage": stage}
+    return model, cfg, subject
+
+
+class Log:
+    """Appends time-stamped lines to ``train.log``."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __call__(self, msg: str) -> None:
+        with open(self.path, "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {msg}\n")

@@ -1,0 +1,178 @@
+"""Stage 2: the pose encoder, trained with the decoder on top of a finished stage 1.
+
+First the between-stage export (``RUN/export/{split}.npz``) for the train *and* test
+splits: the poses stage 2 sees (the train split's *refined* poses from stage 1's
+embeddings; the data's poses elsewhere) and their UV position maps. The original read the
+unrefined poses and prepared no test split. Then the encoder (lr 3e-3) and the decoder
+(lr 3e-4) train with the feature tensor and the poses frozen, under every loss term of
+stage 1 (the original dropped the scale and feature terms here) plus the pose-feature L2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gavatar_cl.avatar.model import AvatarConfig, AvatarModel
+from gavatar_cl.data import io, load_subject
+from gavatar_cl.train.loop import Optim, fit, milestones
+from gavatar_cl.train.runs import (
+    Log,
+    TrainingError,
+    build_model,
+    checkpoint_path,
+    history_path,
+    read_checkpoint,
+    read_config,
+    split_tensors,
+)
+from gavatar_cl.train.stage1 import TrainConfig, image_terms, load_lpips, offset_weight
+
+EXPORT_SPLITS = ("train", "test")
+
+
+@dataclasses.dataclass
+class Stage2Config:
+    """Stage-2 training options (stored in ``config.json`` under ``stage2``)."""
+
+    epochs: int = 10
+    lr_network: float = 3e-4
+    lr_encoder: float = 3e-3
+    w_l1: float = 0.8
+    w_dssim: float = 0.2
+    w_lpips: float = 0.2
+    lpips_weights: str | None = None
+    w_offset: float | None = None  #: None: stage 1's final (decayed) offset weight
+    w_scale: float = 0.03
+    w_feature: float = 1.0  #: on the pose-conditioned feature tensor
+    w_pose_feature: float = 10.0
+    ckpt_every: int = 200
+    seed: int = 0
+
+
+def export_path(run: str | os.PathLike, split: str) -> Path:
+    return Path(run) / "export" / f"{split}.npz"
+
+
+@torch.no_grad()
+def export_between_stages(run: str | os.PathLike, model: AvatarModel, subject,
+                          log: Log | None = None) -> dict[str, Path]:
+    """Write ``RUN/export/{train,test}.npz`` (pose [N,J,3], trans [N,3], pose_maps
+    [N,3,R,R] float32) from a stage-1 model; the train split's poses are the refined ones."""
+    paths = {}
+    for split in EXPORT_SPLITS:
+        if split not in subject.splits:
+            continue
+        if split == "train":
+            pose, trans = model.frame_pose(torch.arange(len(subject[split])))
+        else:
+            sp = subject[split]
+            pose = torch.as_tensor(sp.body_pose, dtype=torch.float32).reshape(len(sp), -1, 3)
+            trans = torch.as_tensor(sp.trans, dtype=torch.float32)
+        maps = torch.cat([model.pose_maps(pose[i:i + 16]) for i in range(0, len(pose), 16)])
+        paths[split] = export_path(run, split)
+        io.write_npz(paths[split], {"pose": pose.numpy(), "trans": trans.numpy(),
+                                    "pose_maps": maps.numpy()})
+        if log:
+            log(f"export: {split} ({len(pose)} frames, position maps "
+                f"{tuple(maps.shape[1:])}) -> {paths[split]}")
+    return paths
+
+
+def read_export(run: str | os.PathLike, split: str, n: int) -> dict[str, torch.Tensor]:
+    path = export_path(run, split)
+    try:
+        with np.load(path) as z:
+            d = {k: torch.from_numpy(z[k]) for k in ("pose", "trans", "pose_maps")}
+    except (OSError, KeyError, ValueError) as exc:
+        raise TrainingError(f"{path}: missing or unreadable between-stage export ({exc})") \
+            from None
+    if d["pose"].shape[0] != n:
+        raise TrainingError(f"{path}: {d['pose'].shape[0]} frames, the {split} split has {n}")
+    return d
+
+
+def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
+                 resume: bool = False, progress: bool = True,
+                 stop_after: int | None = None) -> dict:
+    """Train stage 2 of the run ``out``, whose stage 1 must be finished.
+
+    Raises:
+        TrainingError: no finished stage 1, a mismatched checkpoint, a NaN loss.
+    """
+    out = Path(out)
+    cfg = read_config(out)
+    if resume and "stage2" in cfg:
+        cfg2 = Stage2Config(**cfg["stage2"])
+    cfg2 = cfg2 or Stage2Config()
+    train_cfg = TrainConfig(**cfg["train"])
+    root = Path(cfg["data"])
+    subject = load_subject(root, splits=[s for s in EXPORT_SPLITS if (root / s).is_dir()])
+    tr = subject["train"]
+    size = cfg["image_size"]
+    model = build_model(subject, AvatarConfig(**cfg["model"]))
+    ck1 = read_checkpoint(checkpoint_path(out, 1), model, 1)
+    if ck1["iteration"] < ck1["total_iterations"]:
+        raise TrainingError(f"{checkpoint_path(out, 1)}: stage 1 stopped at iteration "
+                            f"{ck1['iteration']} of {ck1['total_iterations']}; finish it "
+                            f"first (gavatar train --out {out} --resume)")
+    model.load_state_dict(ck1["model"])
+    log = Log(out / "train.log")
+    ck2 = checkpoint_path(out, 2)
+    resume = resume and ck2.is_file()
+    if not resume:
+        cfg["stage2"] = dataclasses.asdict(cfg2)
+        io.write_json(out / "config.json", cfg)
+        history_path(out, 2).unlink(missing_ok=True)
+    if not all(export_path(out, s).is_file() for s in EXPORT_SPLITS if s in subject.splits) \
+            or not resume:
+        model.eval()
+        export_between_stages(out, model, subject, log)
+    exp = read_export(out, "train", len(tr))
+    images, K, ext, _, _ = split_tensors(tr, size, model.body.num_joints)
+    n = len(tr)
+
+    # Frozen: the feature tensor and the (refined) poses; trained: encoder and decoder.
+    model.features.requires_grad_(False)
+    model.pose_embed.weight.requires_grad_(False)
+    model.trans_embed.weight.requires_grad_(False)
+    model.use_pose_encoder = True
+    torch.manual_seed(cfg2.seed + 1)
+    opt = torch.optim.Adam([
+        {"params": model.network_parameters(), "lr": cfg2.lr_network},
+        {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}])
+    e = cfg2.epochs
+    optims = [Optim("main", opt, torch.optim.lr_scheduler.MultiStepLR(
+        opt, milestones=milestones(e), gamma=0.1))]
+    w_off = cfg2.w_offset if cfg2.w_offset is not None else \
+        offset_weight(train_cfg, train_cfg.epochs - 1)
+    if not resume:
+        n_enc = sum(p.numel() for p in model.pose_encoder.parameters())
+        log(f"stage 2: {n} train frames, pose encoder of {n_enc} parameters over "
+            f"{tuple(exp['pose_maps'].shape[1:])} position maps, {e} epochs, "
+            f"offset weight {w_off:.3g}")
+    lpips_net = load_lpips(cfg2.lpips_weights, None if resume else log)
+
+    def step(idx, it, epoch):
+        e_idx = ext if ext.ndim == 2 else ext[idx]
+        ren = model.render(None, K, e_idx, size, size, pose=exp["pose"][idx],
+                           trans=exp["trans"][idx], pose_maps=exp["pose_maps"][idx],
+                           backend=train_cfg.backend)
+        gt = images[idx]
+        pred = ren.images
+        d = ren.decoded
+        terms = image_terms(cfg2, pred, gt, lpips_net, True)
+        terms["offset"] = (w_off, (d.offsets ** 2).sum(-1).mean())
+        terms["scale"] = (cfg2.w_scale, d.scales.mean())
+        terms["feature"] = (cfg2.w_feature, ((model.features + d.pose_features) ** 2).mean())
+        terms["pose_feature"] = (cfg2.w_pose_feature, (d.pose_features ** 2).mean())
+        return pred, gt, terms, ren.timings
+
+    return fit(stage=2, run=out, model=model, n_frames=n, epochs=e,
+               batch_size=train_cfg.batch_size, seed=cfg2.seed, ckpt_every=cfg2.ckpt_every,
+               optims=optims, step=step, ckpt=ck2, history_file=history_path(out, 2),
+               log=log, resume=resume, progress=progress, stop_after=stop_after)
