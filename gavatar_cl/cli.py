@@ -245,10 +245,17 @@ def main(argv: list[str] | None = None) -> int:
     _add_synth(sub)
     _add_train(sub)
     _add_eval(sub)
+    from gavatar_cl import demo
+    from gavatar_cl.animate import cli as animate_cli
+
+    animate_cli.add_parsers(sub)
+    demo.add_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "train" and not args.resume and not args.data and args.stage != "2":
         parser.error("train: --data is required (unless --resume or --stage 2)")
-    return {"info": _info, "synth": _synth, "train": _train, "eval": _eval}[args.command](args)
+    return {"info": _info, "synth": _synth, "train": _train, "eval": _eval,
+            "animate": animate_cli.run_animate, "export": animate_cli.run_export,
+            "demo": demo.main_demo}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -241,15 +241,23 @@ class AvatarModel(nn.Module):
 
     def posed(self, pose: torch.Tensor, trans: torch.Tensor, *, backend: str | None = None,
               warmup: bool = False, pose_maps: torch.Tensor | None = None,
-              timings: dict | None = None) -> Posed:
+              decoded: Decoded | None = None, timings: dict | None = None) -> Posed:
         """The avatar's Gaussians in poses [B, J, 3] with translations [B, 3].
 
-        In stage 2 the position maps of ``pose`` are computed unless given."""
+        In stage 2 the position maps of ``pose`` are computed unless given. ``decoded``:
+        stage 1's pose-independent :meth:`decode` output, computed once and reused for
+        every frame of an animation (the network then costs nothing per frame)."""
         t0 = time.perf_counter()
-        if self.use_pose_encoder and pose_maps is None:
-            with torch.no_grad():
-                pose_maps = self.pose_maps(pose)
-        dec = self.decode(warmup, pose_maps if self.use_pose_encoder else None)
+        if decoded is not None:
+            if self.use_pose_encoder:
+                raise ValueError("`decoded` can be reused only in stage 1: stage 2's "
+                                 "attributes depend on the pose")
+            dec = decoded
+        else:
+            if self.use_pose_encoder and pose_maps is None:
+                with torch.no_grad():
+                    pose_maps = self.pose_maps(pose)
+            dec = self.decode(warmup, pose_maps if self.use_pose_encoder else None)
         t1 = time.perf_counter()
         tf = self.joint_transforms(pose.float(), trans.float())
         pts = self.canonical_points + dec.offsets  # [B', M, 3]
@@ -273,7 +281,8 @@ class AvatarModel(nn.Module):
                width: int, height: int, *, pose: torch.Tensor | None = None,
                trans: torch.Tensor | None = None, backend: str | None = None,
                warmup: bool = False, bg=(1.0, 1.0, 1.0),
-               pose_maps: torch.Tensor | None = None) -> Rendered:
+               pose_maps: torch.Tensor | None = None,
+               decoded: Decoded | None = None) -> Rendered:
         """Render frames: training frames by index (``frames``, using the pose embeddings) or
         any poses (``pose`` [B, J, 3], ``trans`` [B, 3]).
 
@@ -281,12 +290,13 @@ class AvatarModel(nn.Module):
             K: [3, 3] intrinsics at the render size; extrinsics: [4, 4] or [B, 4, 4].
             backend: "opencl" or "torch" for skinning and rasterization.
             pose_maps: stage 2's position maps of the poses (computed when None).
+            decoded: stage 1's cached :meth:`decode` output (see :meth:`posed`).
         """
         if pose is None:
             pose, trans = self.frame_pose(frames)
         timings: dict = {}
         p = self.posed(pose, trans, backend=backend, warmup=warmup, pose_maps=pose_maps,
-                       timings=timings)
+                       decoded=decoded, timings=timings)
         t2 = time.perf_counter()
         b = p.means.shape[0]
         ext = extrinsics if extrinsics.ndim == 3 else extrinsics[None].expand(b, 4, 4)

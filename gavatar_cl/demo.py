@@ -1,0 +1,263 @@
+"""``gavatar demo``: the main job, end to end on the default subject.
+
+Synthesises the default subject (if absent), trains both stages on a schedule sized for a
+2-core CPU, evaluates each stage on every split, animates the novel-pose motions, exports a
+3DGS PLY, and writes a one-page report (``report.md`` with ``report.json`` and a plot).
+Re-running continues where a killed demo stopped: every step skips what is already done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+from gavatar_cl.data import io
+
+#: The demo's model and schedule, chosen by the measurements in the README (quality per
+#: minute on 2 cores): 256 px renders of the 512 px subject, UV 128 (10k Gaussians), a
+#: 32-channel feature tensor and a 6x128 MLP.
+DEMO = dict(image_size=256, query_res=128, feat_channels=32, feat_res=128, mlp_width=128,
+            mlp_depth=6, mlp_skip=4, encoder_width=16, epochs=24, stage2_epochs=8)
+#: The same on a toy subject, for a check in a minute (``--quick``; not the paper's target).
+QUICK = dict(image_size=64, query_res=64, feat_channels=16, feat_res=32, mlp_width=32,
+             mlp_depth=3, mlp_skip=2, encoder_width=8, epochs=6, stage2_epochs=2)
+QUICK_SUBJECT = dict(size=64, n_train=8, n_test=4, n_novel_pose=4, n_novel_view=4,
+                     supersample=1)
+
+
+def _train_args(out: Path, data: Path, sched: dict, backend: str, lpips: str | None,
+                resume: bool) -> argparse.Namespace:
+    return argparse.Namespace(
+        out=out, data=data, stage="all", resume=resume, quiet=False, backend=backend,
+        image_size=sched["image_size"], query_res=sched["query_res"],
+        feat_channels=sched["feat_channels"], feat_res=sched["feat_res"],
+        mlp_width=sched["mlp_width"], mlp_depth=sched["mlp_depth"],
+        mlp_skip=sched["mlp_skip"], encoder_width=sched["encoder_width"],
+        anisotropic=False, learn_opacity=False, motion_refinement="auto",
+        no_motion_refinement=False, epochs=sched["epochs"],
+        stage2_epochs=sched["stage2_epochs"], batch_size=1, scale_warmup=None,
+        lpips_weights=lpips, ckpt_every=200, seed=0)
+
+
+def _stage_seconds(run: Path, stage: int) -> float | None:
+    from gavatar_cl.train.runs import history_path
+
+    p = history_path(run, stage)
+    if not p.is_file():
+        return None
+    return float(sum(h["time"]["total"] for h in io.read_json(p)["iterations"]))
+
+
+def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
+             quick: bool = False, lpips_weights: str | None = None,
+             data: str | Path | None = None) -> dict:
+    """Run (or continue) the demo in ``workdir``; returns the report dict."""
+    from gavatar_cl.animate import animate_run
+    from gavatar_cl.cli import train_run
+    from gavatar_cl.data import load_subject
+    from gavatar_cl.data.synth import SynthConfig, generate
+    from gavatar_cl.eval.metrics import main_eval
+    from gavatar_cl.export.avatar import export_run
+    from gavatar_cl.train.runs import checkpoint_path, read_checkpoint, read_config
+
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    sched = QUICK if quick else DEMO
+    steps: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    # 1. The subject.
+    t = time.perf_counter()
+    subj = Path(data) if data else work / "subject"
+    if data is None:
+        cfg = SynthConfig(**QUICK_SUBJECT) if quick else SynthConfig()
+        print(f"[demo] subject: {subj} (synthetic default subject; resumes if partial)")
+        generate(subj, cfg)
+    load_subject(subj)
+    steps["subject"] = time.perf_counter() - t
+
+    # 2. Training, both stages (continues a stopped run).
+    run = work / "run"
+    resume = (run / "config.json").is_file()
+    if resume:
+        old = read_config(run)
+        want = {k: sched[k] for k in ("query_res", "feat_channels", "feat_res", "mlp_width",
+                                      "mlp_depth", "mlp_skip", "encoder_width")}
+        have = {k: old["model"].get(k) for k in want}
+        if have != want or old["train"]["epochs"] != sched["epochs"]:
+            raise SystemExit(f"gavatar demo: {run} holds another configuration ({have}); "
+                             f"move it away or use another --workdir")
+    print(f"[demo] training {run} (backend {backend})"
+          + (" — continuing the stopped run" if resume else ""))
+    t = time.perf_counter()
+    train_run(_train_args(run, subj, sched, backend, lpips_weights, resume))
+    steps["training"] = time.perf_counter() - t
+
+    # 3. Evaluation after each stage.
+    t = time.perf_counter()
+    metrics = {s: main_eval(run, None, backend=backend, stage=s, lpips_weights=lpips_weights)
+               for s in (1, 2)}
+    steps["evaluation"] = time.perf_counter() - t
+
+    # 4. Animation (the novel-pose motions, after stage 2 and after stage 1) and the PLY.
+    t = time.perf_counter()
+    anim = {}
+    for s in (2, 1):
+        anim[s] = animate_run(run, "novel_pose", run / "animate" / f"novel_pose_stage{s}.mp4",
+                              backend=backend, stage=s, write_frames=False,
+                              n_frames=12 if quick else None)
+    turn = animate_run(run, "apose", run / "animate" / "turntable.gif", fmt="gif",
+                       turntable=True, backend=backend, stage=2, write_frames=False,
+                       n_frames=12 if quick else 36)
+    ply = export_run(run, run / "avatar_canonical.ply")
+    steps["animation"] = time.perf_counter() - t
+    steps["total"] = time.perf_counter() - t_all
+
+    ck = {s: read_checkpoint(checkpoint_path(run, s)) for s in (1, 2)}
+    report = {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "quick": quick, "backend": backend, "device": anim[2]["device"],
+        "machine": f"{platform.processor() or platform.machine()}, {_cpus()} CPUs",
+        "subject": str(subj.resolve()), "run": str(run.resolve()),
+        "schedule": sched, "gaussians": ck[1]["num_gaussians"],
+        "iterations": {s: ck[s]["iteration"] for s in (1, 2)},
+        "training_seconds": {s: _stage_seconds(run, s) for s in (1, 2)},
+        "metrics": {s: {k: {m: v[m] for m in ("psnr", "ssim", "lpips", "frames") if m in v}
+                        for k, v in metrics[s].items()} for s in (1, 2)},
+        "animation": {f"stage{s}": {k: anim[s][k] for k in ("frames", "fps", "fps_warm",
+                                                            "size")} for s in (2, 1)},
+        "turntable": Path(turn["video"]).name,
+        "ply": ply["path"], "steps_seconds": steps,
+        "lpips": "on" if lpips_weights else "off (no --lpips-weights; nothing downloaded)",
+        "target": {"minutes": 30, "test_psnr_db": 28.0},
+    }
+    report = json.loads(json.dumps(report))  # int keys -> str, as written
+    io.write_json(run / "report.json", report)
+    _plot(run, run / "report_curves.png")
+    io.write_bytes(run / "report.md", _markdown(report, run).encode())
+    print(f"[demo] report: {run / 'report.md'}")
+    return report
+
+
+def _cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _plot(run: Path, path: Path) -> None:
+    """Train PSNR against training time for both stages, test PSNR per stage as points."""
+    import io as _io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from gavatar_cl.train.runs import history_path
+
+    fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
+    t0 = 0.0
+    for s, colour in ((1, "tab:blue"), (2, "tab:orange")):
+        hist = io.read_json(history_path(run, s))["iterations"]
+        t = t0 + np.cumsum([h["time"]["total"] for h in hist]) / 60
+        p = np.array([h["psnr"] for h in hist])
+        k = max(1, len(p) // 60)
+        ax.plot(t, p, color=colour, alpha=0.25, lw=0.8)
+        smooth = np.convolve(p, np.ones(k) / k, mode="valid")
+        ax.plot(t[k - 1:], smooth, color=colour, label=f"stage {s} train PSNR")
+        m = run / "eval" / f"stage{s}" / "test.json"
+        if m.is_file():
+            ax.scatter([t[-1]], [io.read_json(m)["psnr"]], color=colour, marker="*", s=120,
+                       zorder=3, label=f"stage {s} test PSNR")
+        t0 = float(t[-1])
+    ax.axhline(28.0, color="grey", ls="--", lw=0.8, label="target 28 dB")
+    ax.set_xlabel("training time (min)")
+    ax.set_ylabel("PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    io.write_bytes(path, buf.getvalue())
+
+
+def _markdown(r: dict, run: Path) -> str:
+    m = r["metrics"]
+    splits = list(m["1"])
+    lines = [f"# gavatar demo report — {r['date']}", "",
+             f"Backend **{r['backend']}** on **{r['device']}** ({r['machine']}). "
+             f"{r['gaussians']} Gaussians; schedule: "
+             + ", ".join(f"{k} {v}" for k, v in r["schedule"].items())
+             + f". LPIPS {r['lpips']}.", "",
+             "## Metrics per stage and split", "",
+             "| split | stage 1 PSNR | stage 1 SSIM | stage 2 PSNR | stage 2 SSIM |",
+             "|---|---|---|---|---|"]
+    for s in splits:
+        a, b = m["1"][s], m["2"][s]
+        lines.append(f"| {s} ({a['frames']} frames) | {a['psnr']:.2f} dB | {a['ssim']:.4f} | "
+                     f"{b['psnr']:.2f} dB | {b['ssim']:.4f} |")
+    tt = r["training_seconds"]
+    st = r["steps_seconds"]
+    test2 = m["2"].get("test", {}).get("psnr")
+    lines += ["", "## Time", "",
+              f"- training: stage 1 {tt['1'] / 60:.1f} min ({r['iterations']['1']} iterations), "
+              f"stage 2 {tt['2'] / 60:.1f} min ({r['iterations']['2']} iterations)",
+              "- steps this session: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in st.items()),
+              f"- target: the whole demo in at most {r['target']['minutes']} min and test PSNR "
+              f">= {r['target']['test_psnr_db']} dB — "
+              + ("met" if test2 is not None and test2 >= r["target"]["test_psnr_db"]
+                 and st["total"] <= 60 * r["target"]["minutes"] else "not met")
+              + (" (quick mode: a toy subject, not the target's)" if r["quick"] else ""),
+              "", "## Animation", ""]
+    for k, v in r["animation"].items():
+        lines.append(f"- {k}: {v['frames']} frames at {v['size'][0]}x{v['size'][1]}, "
+                     f"{v['fps_warm']:.1f} FPS rendering (network, skinning, rasterizer; "
+                     f"{v['fps']:.1f} FPS including the first frame)")
+    lines += [f"- videos: `animate/novel_pose_stage2.mp4`, `animate/novel_pose_stage1.mp4`, "
+              f"`animate/turntable.gif`; 3DGS PLY: `{Path(r['ply']).name}`", "",
+              "## Training curves", "", "![curves](report_curves.png)", "",
+              "## Test frames (truth | render | error x4)", ""]
+    for s in ("1", "2"):
+        for split in splits:
+            if (run / "eval" / f"stage{s}" / f"{split}_grid.png").is_file():
+                lines.append(f"Stage {s}, {split}: ![](eval/stage{s}/{split}_grid.png)")
+    return "\n".join(lines) + "\n"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="the main job: synthesise, train, evaluate, animate",
+                       description="Synthesise the default subject (if absent), train both "
+                       "stages, evaluate each on every split, animate, export a PLY and "
+                       "write WORKDIR/run/report.md. Re-running continues a stopped demo.")
+    p.add_argument("--workdir", default="gavatar_demo", help="where the subject and run go")
+    p.add_argument("--data", default=None, help="use this subject folder instead")
+    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
+    p.add_argument("--lpips-weights", default=None, help="local LPIPS weights (optional)")
+    p.add_argument("--quick", action="store_true",
+                   help="a toy subject and schedule (a minute): checks the pipeline only")
+
+
+def main_demo(args) -> int:
+    from gavatar_cl.animate import MotionError
+    from gavatar_cl.data.dataset import DatasetError
+    from gavatar_cl.train import TrainingError
+
+    try:
+        r = run_demo(args.workdir, backend=args.backend, quick=args.quick,
+                     lpips_weights=args.lpips_weights, data=args.data)
+    except (TrainingError, DatasetError, MotionError) as exc:
+        print(f"gavatar demo: {exc}", flush=True)
+        return 1
+    m = r["metrics"]
+    for s in ("1", "2"):
+        print(f"stage {s}: " + ", ".join(f"{k} {v['psnr']:.2f} dB" for k, v in m[s].items()))
+    print(f"total {r['steps_seconds']['total'] / 60:.1f} min")
+    return 0
+
+
+__all__ = ["DEMO", "QUICK", "add_parser", "main_demo", "run_demo"]
