@@ -48,7 +48,7 @@ class TrainConfig:
     offset_decay: float = 0.85  #: per ``offset_decay_epochs`` (20 of the paper's 200)
     w_scale: float = 0.03
     w_feature: float = 1.0
-    scale_warmup_iters: int | None = None  #: None: 1000 of the paper's 200 epochs, scaled
+    scale_warmup_iters: int | None = None  #: None: the paper's 1000 of 22800, scaled
     ckpt_every: int = 200
     seed: int = 0
 
@@ -152,8 +152,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
     iters_per_epoch = -(-n // train_cfg.batch_size)
     total = e * iters_per_epoch
     warm = train_cfg.scale_warmup_iters
-    if warm is None:  # the paper's 1000 iterations of 200 epochs x 228 frames / 2
-        warm = round(1000 * total / (200 * 228))
+    if warm is None:  # the paper's 1000 of its 200 epochs x 114 iterations (228 frames,
+        warm = round(1000 * total / (200 * 114))  # batch 2): the same fraction
     lpips_from = round(30 * e / 200)
     if not resume:
         log(f"stage 1: data {cfg['data']}, {n} train frames at {size}x{size}, "
