@@ -3,6 +3,7 @@
     python bench/fps.py                  # both scenes at 512x512, 100k Gaussians
     python bench/fps.py --quick          # small scenes, a few seconds (run by the tests)
     python bench/fps.py --json out.json --scenes avatar --repeat 21
+    python bench/fps.py --run RUN --parts avatar   # a trained run's animation only
 
 Scenes: (a) "avatar" -- 100k isotropic, opacity-1, RGB Gaussians on a 1.7 m body surface
 (the GaussianAvatar setting: fixed opacity, isotropic scale, precomputed colour), and (b)
@@ -13,6 +14,15 @@ for OpenCL the kernel times from profiling events are listed too. Error is again
 reference backend in float64. Each (scene, backend) runs in its own process, so its peak
 memory (max RSS) is its own. The paper's 35 FPS (RTX 3090, animation) is the reference
 line.
+
+Avatar animation (JSON ``avatar_animation``): a trained avatar (``--run RUN``, or a short
+run built here on a generated subject with the DEMO model options -- FPS does not depend on
+training quality) animated through the ``walk`` motion at 512x512 and 1024x1024 per
+backend: stage 1 decodes its pose-independent attributes once, then skins and rasterizes
+each frame; stage 2 runs the pose map, pose encoder and decoder every frame. Per frame:
+network, skinning, project, bin, sort (the sort kernels' profiling events, OpenCL only)
+and blend, medians over ``--frames`` frames after ``--warmup`` (the torch reference gets
+``--torch-frames``, half of them above 512).
 """
 
 from __future__ import annotations
@@ -154,6 +164,101 @@ def _reference_image(scene, settings):
     return img
 
 
+# --- Avatar animation: a trained avatar, end to end -------------------------------------
+
+AVATAR_SIZES = (512, 1024)
+AVATAR_MOTION = "walk"
+BREAKDOWN = ("network", "skinning", "project", "bin", "sort", "blend")
+
+
+def _avatar_frame(model, stages, pose, trans, K, E, size, backend, bg, cached):
+    """One animation frame, as AvatarModel.render does it, with each stage timed (wall
+    time; every stage call synchronises). Returns (image [3, H, W], {stage: seconds},
+    (tile-Gaussian intersections, the decoded attributes))."""
+    from gavatar_cl.camera import settings_from_K
+
+    project, bin_gaussians, blend = stages
+    tm: dict = {}
+    t0 = time.perf_counter()
+    p = model.posed(pose, trans, backend=backend, decoded=cached, timings=tm)
+    t1 = time.perf_counter()
+    dec = p.decoded
+    st = settings_from_K(E, K, size, size, bg=bg,
+                         fixed_opacity=None if dec.opacities is not None else 1.0)
+    scales = dec.scales[0]
+    rot = None if p.rotations is None or scales.shape[1] == 1 else p.rotations[0]
+    m2d, con, depth, radii, tiles, _ = project(p.means[0].contiguous(), scales, rot, None,
+                                               None, st)
+    t2 = time.perf_counter()
+    binning = bin_gaussians(m2d.detach(), radii, depth, tiles, st)
+    t3 = time.perf_counter()
+    op = None if dec.opacities is None else dec.opacities[0].reshape(-1)
+    img, _, _ = blend(m2d, con, op, dec.colors[0], st.bg.to(m2d.dtype), binning, st)
+    t4 = time.perf_counter()
+    return img, {"network": tm["network"], "skinning": tm["skinning"], "project": t2 - t1,
+                 "bin+sort": t3 - t2, "blend": t4 - t3, "total": t4 - t0}, \
+        (int(binning.num_intersections), dec)
+
+
+def avatar_worker(run: str, backend: str, sizes: list[int], frames: dict, warmup: int) -> dict:
+    """Both stages of a trained run through a motion, at each size, on one backend; runs in
+    its own process. ``frames``: {size: frames measured} (after ``warmup`` frames)."""
+    from gavatar_cl.animate.motion import load_motion
+    from gavatar_cl.animate.render import subject_camera
+    from gavatar_cl.cl import record
+    from gavatar_cl.train import load_run
+
+    out = []
+    for stage in (1, 2):
+        model, cfg, subject = load_run(run, stage=stage)
+        bg = tuple(c / 255 for c in subject.metadata.get("background", (255, 255, 255)))
+        stages = _stages(backend)
+        for size in sizes:
+            n = frames[size]
+            pose, trans = load_motion(AVATAR_MOTION, model.body, n + warmup,
+                                      floor=subject.metadata.get("floor_height"))
+            K, E = subject_camera(subject, size)
+            times: dict = {k: [] for k in ("network", "skinning", "project", "bin+sort",
+                                           "blend", "total")}
+            kernel: dict = {}
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                cached = model.decode() if stage == 1 else None  # stage 1: decode once
+                decode_once = time.perf_counter() - t0
+                for i in range(n + warmup):  # the first frames build kernels, warm caches
+                    with record() as rec:
+                        img, t, (m, dec) = _avatar_frame(model, stages, pose[i:i + 1],
+                                                         trans[i:i + 1], K, E, size, backend,
+                                                         bg, cached)
+                    if i >= warmup:
+                        for k, v in t.items():
+                            times[k].append(v)
+                        for k, v in rec.totals().items():
+                            kernel.setdefault(k, []).append(v)
+                # the staged frame is AvatarModel.render's frame: check on the last pose
+                ref = model.render(None, K, E, size, size, pose=pose[-1:], trans=trans[-1:],
+                                   backend=backend, bg=bg, decoded=cached).images[0]
+            ms = {k: 1e3 * median(v) for k, v in times.items()}
+            kms = {k: 1e3 * median(v) for k, v in kernel.items()}
+            # bin+sort splits into the sort kernels (profiling events) and the rest; the
+            # torch reference has no events: its sort stays inside "bin"
+            sort = kms.get("sort")
+            bd = {"network": ms["network"], "skinning": ms["skinning"],
+                  "project": ms["project"],
+                  "bin": ms["bin+sort"] - (sort or 0.0), "sort": sort, "blend": ms["blend"]}
+            out.append({
+                "stage": stage, "size": size, "backend": backend, "frames": n,
+                "warmup_frames": warmup, "fps": 1e3 / ms["total"], "ms_per_frame": ms["total"],
+                "breakdown_ms": bd, "ms": ms, "kernel_ms": kms,
+                "decode_once_ms": 1e3 * decode_once if stage == 1 else None,
+                "num_gaussians": model.num_gaussians, "num_intersections_last": m,
+                # the splat footprint sets the blending work: scale in texel spacings
+                "scale_median_texels": float((dec.scales / model.spacing).median()),
+                "max_abs_vs_model_render": float((img - ref).abs().max())})
+    return {"backend": backend, "results": out,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
 def _spawn(scene, backend, args) -> dict:
     cmd = [sys.executable, __file__, "--worker", scene, backend, "--size", str(args.size),
            "--n", str(args.n), "--repeat", str(args.repeat)]
@@ -185,6 +290,105 @@ def sort_ms(r: dict) -> str:
     return f"{k['sort']:.1f}" if "sort" in k else "-"
 
 
+def _avatar_frames(args, backend: str) -> dict:
+    """Frames measured per size: the torch reference is slow, so it gets fewer."""
+    if backend == "opencl":
+        return {s: args.frames for s in args.avatar_sizes}
+    return {s: max(1, args.torch_frames if s <= 512 else args.torch_frames // 2)
+            for s in args.avatar_sizes}
+
+
+def _avatar_run(args) -> tuple[str, dict]:
+    """(run folder, where it came from): ``--run``, or a short run built here."""
+    if args.run:
+        return args.run, {"source": "given run", "run": str(Path(args.run).resolve())}
+    from scenes import CACHE, short_run, small_subject
+
+    t0 = time.perf_counter()
+    size, n_train = (64, 4) if args.quick else (128, 8)
+    data = small_subject(size, n_train, 2)
+    run = CACHE / ("fps_short_run_quick" if args.quick else "fps_short_run")
+    summ = short_run(run, data, image_size=size, quick=args.quick)
+    return str(run), {
+        "source": "built a short run", "run": str(run), "subject": str(data),
+        "model": "QUICK (toy)" if args.quick else "DEMO",
+        "iterations": {k: v["iterations"] for k, v in summ.items()},
+        "seconds": time.perf_counter() - t0,
+        "note": (f"a short run on a generated {size}x{size} subject ({n_train} training "
+                 f"frames): stage 1 and stage 2 for {n_train} iterations each, with the "
+                 + ("QUICK toy" if args.quick else "DEMO") + " model options of "
+                 "gavatar_cl/demo.py. Its avatar is barely trained; FPS does not depend "
+                 "on training quality (same Gaussian count, same networks; the blending "
+                 "work follows the splats' footprint: scale_median_texels and "
+                 "num_intersections_last per row let one compare with a trained run).")}
+
+
+def _spawn_avatar(run: str, backend: str, args) -> dict:
+    spec = {"sizes": args.avatar_sizes, "frames": _avatar_frames(args, backend),
+            # torch builds no kernels: one frame warms it up
+            "warmup": args.warmup if backend == "opencl" else min(args.warmup, 1)}
+    cmd = [sys.executable, __file__, "--avatar-worker", run, backend, json.dumps(spec)]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"avatar worker {backend} failed:\n{out.stderr[-4000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _avatar_table(rows: list[dict]) -> str:
+    head = (f"{'stage':5} {'backend':7} {'size':>5} {'FPS':>7} {'ms':>8} "
+            + " ".join(f"{k:>8}" for k in BREAKDOWN) + f" {'frames':>6} {'vs paper':>8}")
+    out = [head]
+    for r in rows:
+        b = r["breakdown_ms"]
+        cells = " ".join(f"{b[k]:8.1f}" if b[k] is not None else f"{'-':>8}"
+                         for k in BREAKDOWN)
+        out.append(f"{r['stage']:5} {r['backend']:7} {r['size']:5} {r['fps']:7.2f} "
+                   f"{r['ms_per_frame']:8.1f} {cells} {r['frames']:6} "
+                   f"{r['fps'] / PAPER_FPS:7.2f}x")
+    return "\n".join(out) + (
+        f"\n(ms per frame, wall time per stage, medians; paper: {PAPER_FPS:.0f} FPS on an RTX "
+        "3090. Stage 1 decodes once and reuses it, so its network is ~0; stage 2 runs the "
+        "pose encoder and decoder every frame. sort: the sort kernels' share of bin+sort "
+        "(OpenCL profiling events); the torch reference's sort is inside bin.)")
+
+
+def avatar_section(args) -> dict:
+    run, info = _avatar_run(args)
+    print(f"avatar animation: {info['source']} ({run})"
+          + (f" -- {info['note']}" if "note" in info else ""), flush=True)
+    rows, rss = [], {}
+    for backend in args.backends:
+        print(f"  running avatar animation / {backend} ...", flush=True)
+        w = _spawn_avatar(run, backend, args)
+        rows += w["results"]
+        rss[backend] = w["peak_rss_mb"]
+    print(_avatar_table(rows))
+    for r in rows:
+        if r["backend"] != "opencl" and any(x["frames"] > r["frames"] for x in rows):
+            print(f"  note: {r['backend']} at {r['size']}: {r['frames']} frames measured "
+                  f"(it is slow; OpenCL: {args.frames})")
+            break
+    summary = {}
+    for stage in (1, 2):
+        for size in args.avatar_sizes:
+            by = {r["backend"]: r for r in rows if r["stage"] == stage and r["size"] == size}
+            if "opencl" in by and "torch" in by:
+                sp = by["opencl"]["fps"] / by["torch"]["fps"]
+                summary[f"stage{stage}_{size}"] = {"speedup_opencl_vs_torch": sp}
+                print(f"stage {stage} at {size}: OpenCL {by['opencl']['fps']:.1f} FPS, "
+                      f"{sp:.1f}x the torch reference; paper {PAPER_FPS:.0f} FPS")
+    return {**info, "motion": AVATAR_MOTION, "sizes": args.avatar_sizes,
+            "warmup_frames": args.warmup, "paper_fps": PAPER_FPS,
+            "breakdown_keys": list(BREAKDOWN), "results": rows, "summary": summary,
+            "peak_rss_mb": rss,
+            "method": "Each frame: AvatarModel.posed (stage 1 with the decode cached once, "
+                      "stage 2 with pose map + pose encoder + decoder) then the rasterizer's "
+                      "project, bin+sort and blend stages called one by one, as "
+                      "AvatarModel.render does (max_abs_vs_model_render checks it), under "
+                      "torch.no_grad; wall time per stage, medians over the measured frames "
+                      "after the warm-up frames. Frame i renders pose i of the motion."}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
@@ -194,28 +398,52 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=11)
     p.add_argument("--quick", action="store_true", help="small scenes, few repeats")
     p.add_argument("--json", default=str(RESULTS / "fps.json"))
+    p.add_argument("--parts", nargs="+", default=["scenes", "avatar"],
+                   choices=["scenes", "avatar"],
+                   help="rasterizer scenes and/or the trained avatar's animation")
+    p.add_argument("--run", default=None,
+                   help="a trained run for the avatar animation (default: build a short run)")
+    p.add_argument("--avatar-sizes", nargs="+", type=int, default=list(AVATAR_SIZES))
+    p.add_argument("--frames", type=int, default=20, help="avatar frames measured (OpenCL)")
+    p.add_argument("--torch-frames", type=int, default=4,
+                   help="avatar frames measured by the torch reference at <= 512 (half at "
+                        "larger sizes)")
+    p.add_argument("--warmup", type=int, default=2, help="avatar frames before measuring")
     p.add_argument("--worker", nargs=2, metavar=("SCENE", "BACKEND"), help=argparse.SUPPRESS)
+    p.add_argument("--avatar-worker", nargs=3, metavar=("RUN", "BACKEND", "SPEC"),
+                   help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.quick:
         args.size, args.n, args.repeat = 128, 5000, 3
+        args.avatar_sizes, args.frames, args.torch_frames, args.warmup = [256], 4, 2, 1
         if args.json == str(RESULTS / "fps.json"):
             args.json = str(RESULTS / "fps_quick.json")
     if args.worker:
         print(json.dumps(worker(args.worker[0], args.worker[1], args.size, args.n,
                                 args.repeat)))
         return 0
+    if args.avatar_worker:
+        run, backend, spec = args.avatar_worker
+        spec = json.loads(spec)
+        print(json.dumps(avatar_worker(run, backend, spec["sizes"],
+                                       {int(k): v for k, v in spec["frames"].items()},
+                                       spec["warmup"])))
+        return 0
     env = environment()
     print_environment(env)
-    print(f"{args.n} Gaussians, {args.size}x{args.size}, median of {args.repeat} runs "
-          "(torch reference: of a fifth as many)")
     results = []
-    for scene in args.scenes:
+    scenes = args.scenes if "scenes" in args.parts else []
+    if scenes:
+        print(f"{args.n} Gaussians, {args.size}x{args.size}, median of {args.repeat} runs "
+              "(torch reference: of a fifth as many)")
+    for scene in scenes:
         for backend in args.backends:
             print(f"  running {scene} / {backend} ...", flush=True)
             results.append(_spawn(scene, backend, args))
-    print(_table(results))
+    if results:
+        print(_table(results))
     summary = {}
-    for scene in args.scenes:
+    for scene in scenes:
         by = {r["backend"]: r for r in results if r["scene"] == scene}
         if "opencl" in by and "torch" in by:
             summary[scene] = {
@@ -233,9 +461,12 @@ def main(argv=None) -> int:
             b = by["opencl"]["binning_ms_by_sort_mode"]
             print(f"{scene}: bin+sort {b['depth_first']:.1f} ms with depth-first 32-bit keys, "
                   f"{b['key64']:.1f} ms with 64-bit tile|depth keys")
-    out = write_json(args.json, {"benchmark": "fps", "command": " ".join(
+    data = {"benchmark": "fps", "command": " ".join(
         ["python", "bench/fps.py"] + (argv if argv is not None else sys.argv[1:])),
-        "environment": env, "paper_fps": PAPER_FPS, "results": results, "summary": summary})
+        "environment": env, "paper_fps": PAPER_FPS, "results": results, "summary": summary}
+    if "avatar" in args.parts:
+        data["avatar_animation"] = avatar_section(args)
+    out = write_json(args.json, data)
     print(f"wrote {out}")
     return 0
 

@@ -79,11 +79,157 @@ def skin_section(d: dict) -> list[str]:
     return out
 
 
+def peak_section(d: dict) -> list[str]:
+    env, pk, kr = d["environment"], d["peak"], d["roofline"]
+    f, b = pk["fma"], pk["bandwidth"]
+    sz = kr["sizes"]
+    out = [f"`{d['command']}` ({env['date'][:10]}, {env['opencl_device'].split(' (')[0]}, "
+           f"torch {env['torch']}): device peak {f['gflops']:.1f} GFLOP/s (float32 FMA, "
+           f"best of vector widths and work-group sizes), {b['gbs']:.1f} GB/s (copy "
+           f"{b['copy_gbs']:.1f}, read {b['read_gbs']:.1f}, {b['buffer_mb']:.0f} MB buffer); "
+           f"ridge point {kr['ridge_flops_per_byte']:.1f} flop/byte. Avatar scene, "
+           f"{kr['n']} Gaussians, {kr['size']}x{kr['size']} ({sz['M']} intersections, "
+           f"{sz['Q']} pixel-splat pairs):", "",
+           "| kernel | ms | GFLOP/s | GB/s | flop/byte | bound | % peak FLOP/s | % peak GB/s | "
+           "% roofline |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in kr["kernels"].items():
+        mark = " *" if r.get("fits_in_cache") else ""
+        out.append(f"| {name} | {r['ms']:.2f} | {r['gflops']:.2f} | {r['gbs']:.2f} | "
+                   f"{r['arithmetic_intensity']:.2f} | {r['bound']} | "
+                   f"{100 * r['fraction_of_peak_flops']:.1f}% | "
+                   f"{100 * r['fraction_of_peak_bw']:.1f}% | "
+                   f"{100 * r['fraction_of_roofline']:.1f}%{mark} |")
+    out += ["", "Flops and bytes are estimates from the problem sizes (the formula of each is "
+            "`model` in bench/results/peak.json); integer work counts as operations. "
+            "% roofline: achieved GFLOP/s over min(peak, intensity x bandwidth). *: the "
+            "kernel's bytes fit in the device's reported cache, so it can pass the DRAM "
+            "bandwidth."]
+    return out
+
+
+def stress_section(d: dict) -> list[str]:
+    env = d["environment"]
+    out = [f"`{d['command']}` ({env['date'][:10]}, {env['opencl_device'].split(' (')[0]}, "
+           f"torch {env['torch']}; general scene, SH-3, median of {d['repeat']}):", "",
+           "| Gaussians | size | forward ms | fwd+bwd ms | intersections | peak RSS MB | "
+           "fwd+bwd ns/Gaussian | fwd+bwd ns/pixel | non-finite |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in d["results"]:
+        out.append(f"| {r['n']} | {r['size']} | {r['forward_ms']:.1f} | "
+                   f"{r['forward_backward_ms']:.1f} | {r['num_intersections']} | "
+                   f"{r['peak_rss_mb']:.0f} | {1e6 * r['forward_backward_ms'] / r['n']:.1f} | "
+                   f"{1e6 * r['forward_backward_ms'] / r['pixels']:.1f} | "
+                   f"{r['nonfinite_total']} |")
+    for s in d.get("skipped", []):
+        out.append(f"| {s['n']} | {s['size']} | skipped: {s['reason']} | | | | | | |")
+    out += [""] + [f"- {k['statement']}" for k in d["linearity"].values()]
+    out.append(f"- Non-finite values in the images and every gradient: "
+               f"{d['nonfinite_total']} ({'pass' if d['passed'] else 'FAIL'}).")
+    return out
+
+
+def avatar_animation_section(d: dict) -> list[str]:
+    """fps.json's ``avatar_animation``: a trained avatar's end-to-end animation FPS."""
+    a, env = d["avatar_animation"], d["environment"]
+    keys = a["breakdown_keys"]
+    out = [f"Avatar animation, `{d['command']}` ({env['date'][:10]}, "
+           f"{env['opencl_device'].split(' (')[0]}, torch {env['torch']}; {a['source']}, "
+           f"motion `{a['motion']}`):", "",
+           "| stage | backend | size | FPS | ms/frame | " + " | ".join(f"{k} ms" for k in keys)
+           + " | frames | vs paper |", "|---" * (6 + len(keys)) + "|---|"]
+    for r in a["results"]:
+        b = r["breakdown_ms"]
+        cells = " | ".join("-" if b[k] is None else f"{b[k]:.1f}" for k in keys)
+        out.append(f"| {r['stage']} | {r['backend']} | {r['size']} | {r['fps']:.2f} | "
+                   f"{r['ms_per_frame']:.1f} | {cells} | {r['frames']} | "
+                   f"{r['fps'] / a['paper_fps']:.2f}x |")
+    n = a["results"][0]["num_gaussians"] if a["results"] else 0
+    out += ["", f"{n} Gaussians; the paper: {a['paper_fps']:.0f} FPS (RTX 3090). Stage 1 "
+            "decodes its pose-independent attributes once and reuses them (network ~0 per "
+            "frame); stage 2 runs the pose encoder and decoder every frame. Wall time per "
+            "stage, medians after warm-up; sort is the sort kernels' share of binning "
+            "(OpenCL profiling events; the torch reference's sort is inside bin)."]
+    if a.get("note"):
+        out.append(f"The avatar: {a['note']}")
+    return out
+
+
+def train_time_section(d: dict) -> list[str]:
+    """train_time.json: per-iteration phases, the paper schedule's projection, the curve."""
+    env, keys = d["environment"], d["phase_keys"]
+    out = [f"`{d['command']}` ({env['date'][:10]}, {env['opencl_device'].split(' (')[0]}, "
+           f"torch {env['torch']}; {d['setup']['source']}, {d['setup']['image_size']} px):",
+           "", "| stage | backend | " + " | ".join(f"{k} ms" for k in keys) + " |",
+           "|---|---" + "|---" * len(keys) + "|"]
+    for p in d["phases"]:
+        out.append(f"| {p['stage']} | {p['backend']} | "
+                   + " | ".join(f"{1e3 * p['phases_s'][k]:.1f}" for k in keys) + " |")
+    s = d["paper_schedule"]
+    out += ["", f"Per iteration at batch 1, medians after warm-up. The paper's schedule "
+            f"({s['stage1_epochs']} + {s['stage2_epochs']} epochs x {s['train_frames']} "
+            f"frames) projected from these times:", ""]
+    for be, pr in d["projection"].items():
+        out.append(f"- {be}: {pr['stage1_minutes']:.0f} + {pr['stage2_minutes']:.0f} = "
+                   f"{pr['total_minutes']:.0f} min, {pr['vs_paper']:.0f}x the paper's "
+                   f"{d['paper_minutes']:.0f} min.")
+    for be, pr in d.get("projection_from_curve_run", {}).items():
+        out.append(f"- {be}, from the longer (PSNR-curve) run's own per-iteration record "
+                   f"(a cross-check on this noisy machine): {pr['total_minutes']:.0f} min, "
+                   f"{pr['vs_paper']:.0f}x.")
+    out += ["", "Assumptions: " + "; ".join(s["assumptions"]) + "."]
+    pts = d["psnr_curve"]["test_points"]
+    if pts:
+        out += ["", "Test PSNR against training time (" + d["psnr_curve"]["source"] + "): "
+                + ", ".join(f"stage {q['stage']} {q['minutes']:.2f} min {q['test_psnr']:.2f} dB"
+                            for q in pts) + f". Plot: `bench/results/{Path(d['plot']).name}`."]
+    return out
+
+
+def pareto_section(d: dict) -> list[str]:
+    """pareto.json: speed against error over model configurations, one axis at a time."""
+    env, pr, fr = d["environment"], d["protocol"], d["fronts"]
+    out = [f"`{d['command']}` ({env['date'][:10]}, {env['opencl_device'].split(' (')[0]}, "
+           f"torch {env['torch']}; {d['data']['source']}; stage 1 only, {pr['iterations']} "
+           "iterations per configuration, motion refinement off):", "",
+           "| config | axis | UV | image | MLP | channels | kernel | Gaussians | s/iter | "
+           "budget s | FPS | test PSNR | novel-pose PSNR | front |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in d["results"]:
+        c = r["config"]
+        mark = ("F" if r["name"] in fr["fps_vs_test_psnr"] else "") + \
+               ("T" if r["name"] in fr["train_time_vs_test_psnr"] else "")
+        novel = "-" if r["novel_pose_psnr"] is None else f"{r['novel_pose_psnr']:.2f}"
+        out.append(f"| {r['name']} | {r['axis']} | {c['query_res']} | {c['image_size']} | "
+                   f"{c['mlp_depth']}x{c['mlp_width']} | {c['feat_channels']} | "
+                   f"{r['variant']} | {r['num_gaussians']} | {r['s_per_iter']:.3f} | "
+                   f"{r['budget_s']:.1f} | {r['fps']:.2f} | {r['test_psnr']:.2f} | {novel} | "
+                   f"{mark or '-'} |")
+    out += ["", f"Pareto front, FPS against test PSNR (F): {', '.join(fr['fps_vs_test_psnr'])}; "
+            f"training time against test PSNR (T): "
+            f"{', '.join(fr['train_time_vs_test_psnr'])}. FPS: {pr['fps']}. PSNR: "
+            f"{pr['psnr']}. A short budget: the PSNRs compare the configurations early in "
+            f"training, not trained avatars. Plot: `bench/results/{Path(d['plot']).name}`."]
+    return out
+
+
 def main() -> int:
     parts = []
     for name, fn in (("fps", fps_section), ("sort", sort_section), ("skin", skin_section)):
         d = _load(name)
         parts += (fn(d) if d else [f"(no bench/results/{name}.json yet)"]) + [""]
+    for name, fn in (("peak", peak_section), ("stress", stress_section)):
+        d = _load(name)  # newer benchmarks: no section at all until their JSON exists
+        if d:
+            parts += fn(d) + [""]
+    d = _load("fps")  # the trained avatar's animation (fps.json's newer section)
+    if d and d.get("avatar_animation"):
+        parts += avatar_animation_section(d) + [""]
+    d = _load("train_time")
+    if d:
+        parts += train_time_section(d) + [""]
+    d = _load("pareto")
+    if d:
+        parts += pareto_section(d) + [""]
     readme = ROOT / "README.md"
     text = readme.read_text()
     if BEGIN not in text or END not in text:

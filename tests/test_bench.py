@@ -38,3 +38,104 @@ def test_other_benchmarks_quick(tmp_path, script):
     assert d["results"]
     if script == "sort.py":
         assert all(r["correct"] for r in d["results"].values())
+
+
+def test_peak_quick(tmp_path):
+    """Device peak and the roofline of the rasterizer's kernels (bench/peak.py)."""
+    d = _run("peak.py", tmp_path / "peak.json")
+    peak = d["peak"]
+    # plausible for anything from a small CPU to a large GPU
+    assert 0.5 < peak["fma"]["gflops"] < 2e5
+    assert 0.1 < peak["bandwidth"]["gbs"] < 2e4
+    rows = d["roofline"]["kernels"]
+    assert {"project", "bin", "sort", "blend fwd", "blend bwd"} <= set(rows)
+    for name, r in rows.items():
+        assert r["ms"] > 0 and r["flops"] > 0 and r["bytes"] > 0 and r["model"], name
+        assert r["bound"] in ("compute", "memory")
+        assert 0 < r["fraction_of_peak_flops"] <= 1.5, name
+        assert r["fraction_of_roofline"] > 0, name
+        if not r["fits_in_cache"]:  # in cache, a kernel may pass the DRAM bandwidth
+            assert r["fraction_of_roofline"] <= 1.5, name
+    for name in ("blend fwd", "blend bwd"):  # the dominant kernels: well-defined fractions
+        assert 0 < rows[name]["fraction_of_roofline"] <= 1.5, name
+
+
+def test_stress_quick(tmp_path):
+    """Large-ish scenes render and back-propagate with no non-finite value (bench/stress.py)."""
+    d = _run("stress.py", tmp_path / "stress.json")
+    assert d["passed"] and d["nonfinite_total"] == 0
+    assert {(r["n"], r["size"]) for r in d["results"]} == {
+        (n, s) for n in (10_000, 50_000) for s in (256, 512)}
+    for r in d["results"]:
+        assert r["nonfinite_total"] == 0 and all(v == 0 for v in r["nonfinite"].values())
+        assert {"image", "means3D", "means2D", "scales", "rotations", "opacities",
+                "shs"} <= set(r["nonfinite"])
+        assert r["forward_ms"] > 0 and r["forward_backward_ms"] > 0
+        assert r["num_intersections"] > 0 and r["peak_rss_mb"] > 0
+    assert d["linearity"]
+
+
+def test_fps_avatar_animation_quick(tmp_path):
+    """A trained avatar's animation FPS, both stages and backends (bench/fps.py --quick)."""
+    d = _run("fps.py", tmp_path / "fps.json", "--parts", "avatar")
+    a = d["avatar_animation"]
+    assert a["source"] == "built a short run" and a["note"]
+    assert {(r["stage"], r["backend"], r["size"]) for r in a["results"]} == {
+        (s, b, 256) for s in (1, 2) for b in ("opencl", "torch")}
+    for r in a["results"]:
+        assert r["fps"] > 0 and r["frames"] >= 1
+        assert set(r["breakdown_ms"]) == {"network", "skinning", "project", "bin", "sort",
+                                          "blend"}
+        assert r["max_abs_vs_model_render"] < 1e-4  # the timed frame is render()'s frame
+        if r["backend"] == "opencl":
+            assert r["breakdown_ms"]["sort"] is not None
+    s1 = [r for r in a["results"] if r["stage"] == 1]
+    assert all(r["decode_once_ms"] > 0 for r in s1)
+
+
+def test_train_time_quick(tmp_path):
+    """Per-iteration phases, the paper-schedule projection and the PSNR curve (toy)."""
+    d = _run("train_time.py", tmp_path / "tt.json", "--plot", str(tmp_path / "tt.png"))
+    assert {(p["stage"], p["backend"]) for p in d["phases"]} == {
+        (s, b) for s in (1, 2) for b in ("opencl", "torch")}
+    for p in d["phases"]:
+        assert set(p["phases_s"]) == set(d["phase_keys"])
+        assert {"data", "network", "skinning", "rasterize", "loss", "backward",
+                "optimizer"} <= set(p["phases_s"])
+        assert p["phases_s"]["total"] > 0
+    for be in ("opencl", "torch"):
+        assert d["projection"][be]["total_minutes"] > 0
+    assert d["paper_schedule"]["assumptions"] and d["paper_minutes"] == 30
+    c = d["psnr_curve"]
+    assert len(c["test_points"]) >= 2 and all(q["test_psnr"] > 5 for q in c["test_points"])
+    assert (tmp_path / "tt.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_pareto_quick(tmp_path):
+    """Speed against error over model configurations (bench/pareto.py --quick)."""
+    import math
+
+    png = tmp_path / "pareto.png"
+    d = _run("pareto.py", tmp_path / "pareto.json", "--png", str(png), "--workdir",
+             str(tmp_path / "runs"))
+    rows = d["results"]
+    assert len(rows) >= 2 and "demo" in {r["name"] for r in rows}
+    assert d["protocol"]["iterations"] > 0 and not d["protocol"]["motion_refinement"]
+    for r in rows:
+        assert r["fps"] > 0 and r["s_per_iter"] > 0 and r["budget_s"] > 0, r["name"]
+        assert r["iterations"] == d["protocol"]["iterations"], r["name"]
+        assert math.isfinite(r["test_psnr"]) and math.isfinite(r["novel_pose_psnr"]), r["name"]
+        assert r["animation"]["images_finite"], r["name"]
+    by = {r["name"]: r for r in rows}
+    for front, key, sign in (("fps_vs_test_psnr", "fps", 1),
+                             ("train_time_vs_test_psnr", "budget_s", -1)):
+        names = d["fronts"][front]
+        assert names and set(names) <= set(by), front
+        pts = {n: (sign * by[n][key], by[n]["test_psnr"]) for n in by}
+        for n in names:  # no configuration dominates a front member
+            assert not any(q[0] >= pts[n][0] and q[1] >= pts[n][1] and q != pts[n]
+                           for m, q in pts.items() if m != n), (front, n)
+        for n in set(by) - set(names):  # and every other one is dominated
+            assert any(q[0] >= pts[n][0] and q[1] >= pts[n][1] and q != pts[n]
+                       for q in pts.values()), (front, n)
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

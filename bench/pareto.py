@@ -1,0 +1,434 @@
+"""Speed against error: model only what the scene needs.
+
+    python bench/pareto.py --data /tmp/subj   # 9 configurations around the DEMO point
+    python bench/pareto.py                    # the same on a reduced generated subject
+    python bench/pareto.py --quick            # a tiny generated subject, 3 configs (tests)
+
+One axis at a time is varied around the DEMO point of gavatar_cl/demo.py (256 px renders,
+UV 128, a 32-channel feature tensor, a 6x128 MLP, isotropic Gaussians of opacity 1 -- the
+paper's kernel): the query UV resolution (how many Gaussians), the render size, the
+network width (with the feature channels), and the kernel variant (anisotropic scales and
+rotations; a learned opacity). Each configuration trains stage 1 only, from the same seed,
+for the same fixed number of iterations (motion refinement off, LPIPS off), then is
+measured for
+
+- training time: the median iteration (after two warm-up iterations) and the budget's
+  time (that median x the iterations; the loop's wall time is stored too);
+- animation FPS at its render size: stage 1 with the decode cached once, skinning and
+  rasterizing every frame of the ``walk`` motion, median over frames after warm-up;
+- test and novel-pose PSNR (gavatar_cl.eval.metrics.evaluate_run on the first
+  ``--eval-frames`` frames of each split, at the configuration's render size).
+
+The Pareto fronts (maximise FPS and test PSNR; minimise training time and maximise test
+PSNR) are listed in the JSON and drawn in the PNG (FPS on a log axis, the front as a step
+line, the DEMO point starred; a second panel: training seconds against PSNR). The budget
+is short: PSNRs are those of an early avatar, comparable with each other (same data, seed
+and schedule), not with a fully trained one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io as _io
+import math
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+
+ensure_importable()
+
+import torch  # noqa: E402
+
+CACHE = RESULTS / "cache"  # gitignored
+MOTION = "walk"
+MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip")
+
+
+def _base(quick: bool) -> dict:
+    """The DEMO point (QUICK's toy with ``quick``): model options and render size."""
+    from gavatar_cl.demo import DEMO, QUICK
+
+    s = QUICK if quick else DEMO
+    return {"image_size": s["image_size"], **{k: s[k] for k in MODEL_KEYS},
+            "anisotropic": False, "learn_opacity": False}
+
+
+#: (name, axis, changes to the DEMO point); the DEMO point itself is "demo".
+CONFIGS = [
+    ("demo", "demo", {}),
+    ("uv64", "query_res", {"query_res": 64}),
+    ("uv256", "query_res", {"query_res": 256}),
+    ("img128", "image_size", {"image_size": 128}),
+    ("img512", "image_size", {"image_size": 512}),
+    ("w32c16", "width", {"mlp_width": 32, "feat_channels": 16}),
+    ("w64c32", "width", {"mlp_width": 64, "feat_channels": 32}),
+    ("aniso", "kernel", {"anisotropic": True}),
+    ("opacity", "kernel", {"learn_opacity": True}),
+]
+QUICK_CONFIGS = [
+    ("demo", "demo", {}),  # QUICK's toy point stands in for DEMO
+    ("uv32", "query_res", {"query_res": 32}),
+    ("aniso", "kernel", {"anisotropic": True}),
+]
+#: The reduced subject made when no --data is given (512 px: the largest render size).
+SUBJECT = dict(size=512, n_train=24, n_test=4, n_novel_pose=4, n_novel_view=0, supersample=1,
+               texture_size=1024)
+QUICK_SUBJECT = dict(size=64, n_train=8, n_test=2, n_novel_pose=2, n_novel_view=0,
+                     supersample=1, texture_size=128)
+
+
+def variant(c: dict) -> str:
+    """The rasterizer kernel variant of a configuration."""
+    if c["anisotropic"] and c["learn_opacity"]:
+        return "aniso+opacity"
+    return "anisotropic" if c["anisotropic"] else (
+        "learned opacity" if c["learn_opacity"] else "isotropic, opacity 1")
+
+
+def subject(quick: bool, cache: Path = CACHE) -> Path:
+    """A reduced synthetic default subject, generated into ``cache`` (reused if present)."""
+    import hashlib
+    import json
+
+    from gavatar_cl.data.synth import SynthConfig, SynthError, generate
+
+    cfg = SynthConfig(**(QUICK_SUBJECT if quick else SUBJECT))
+    key = hashlib.sha1(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:10]
+    out = cache / f"pareto_subject_{cfg.size}px_{cfg.n_train}f_{key}"
+    try:
+        generate(out, cfg, progress=False)
+    except SynthError:  # made by another version of the generator: make it again
+        shutil.rmtree(out)
+        generate(out, cfg, progress=False)
+    return out
+
+
+def train(data: Path, run: Path, c: dict, args) -> dict:
+    """Stage 1 of the DEMO schedule, stopped after ``args.iters`` iterations."""
+    from gavatar_cl.avatar.model import AvatarConfig
+    from gavatar_cl.data import io
+    from gavatar_cl.demo import DEMO
+    from gavatar_cl.train.loop import milestones
+    from gavatar_cl.train.runs import history_path
+    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
+
+    if run.exists():
+        shutil.rmtree(run)
+    mc = AvatarConfig(**{k: c[k] for k in MODEL_KEYS}, anisotropic=c["anisotropic"],
+                      learn_opacity=c["learn_opacity"], motion_refinement=False)
+    tc = TrainConfig(epochs=DEMO["epochs"], image_size=c["image_size"], backend=args.backend,
+                     ckpt_every=0, scale_warmup_iters=args.scale_warmup, seed=0)
+    torch.manual_seed(0)
+    s = train_stage1(data, run, tc, mc, progress=False, stop_after=args.iters)
+    hist = io.read_json(history_path(run, 1))["iterations"]
+    tot = [h["time"]["total"] for h in hist]
+    skip = min(2, len(tot) - 1)  # the first iterations build kernels, warm caches
+    per = median(tot[skip:])
+    return {"iterations": s["iterations"], "s_per_iter": per, "budget_s": per * len(tot),
+            "s_per_iter_min": min(tot[skip:]),
+            "wall_s": s["seconds"], "train_psnr_last": s["psnr"],
+            "num_gaussians": s["num_gaussians"],
+            "lr_first_step_iteration": s["total_iterations"] // tc.epochs
+            * milestones(tc.epochs)[0]}
+
+
+def _animation_setup(run: Path, args) -> dict:
+    from gavatar_cl.animate.motion import load_motion
+    from gavatar_cl.animate.render import subject_camera
+    from gavatar_cl.train import load_run
+
+    model, cfg, subj = load_run(run, stage=1)
+    size = cfg["image_size"]
+    K, E = subject_camera(subj, size)
+    pose, trans = load_motion(MOTION, model.body, args.frames + args.warmup,
+                              floor=subj.metadata.get("floor_height"))
+    t0 = time.perf_counter()
+    cached = model.decode()  # stage 1: pose-independent, decoded once
+    decode_s = time.perf_counter() - t0
+    params = sum(p.numel() for p in model.network_parameters()) + model.features.numel()
+    return {"model": model, "size": size, "K": K, "E": E, "pose": pose, "trans": trans,
+            "bg": tuple(v / 255 for v in subj.metadata.get("background", (255, 255, 255))),
+            "cached": cached, "decode_s": decode_s, "parameters": int(params)}
+
+
+@torch.no_grad()
+def animation_fps(runs: dict[str, Path], args) -> dict[str, dict]:
+    """Stage-1 animation of every run: decode once, then skin + rasterize each frame of the
+    motion. The runs take turns frame by frame (the order rotating), so the machine's load
+    bursts hit every configuration alike."""
+    setups = {name: _animation_setup(run, args) for name, run in runs.items()}
+    names = list(setups)
+    times = {n: {"total": [], "skinning": [], "rasterize": []} for n in names}
+    finite = dict.fromkeys(names, True)
+    for i in range(args.frames + args.warmup):
+        for name in names[i % len(names):] + names[:i % len(names)]:
+            s = setups[name]
+            t0 = time.perf_counter()
+            r = s["model"].render(None, s["K"], s["E"], s["size"], s["size"],
+                                  pose=s["pose"][i:i + 1], trans=s["trans"][i:i + 1],
+                                  backend=args.backend, bg=s["bg"], decoded=s["cached"])
+            dt = time.perf_counter() - t0
+            finite[name] &= bool(torch.isfinite(r.images).all())
+            if i >= args.warmup:
+                times[name]["total"].append(dt)
+                for k in ("skinning", "rasterize"):
+                    times[name][k].append(r.timings[k])
+    out = {}
+    for name in names:
+        t = times[name]
+        out[name] = {"fps": 1.0 / median(t["total"]), "ms_per_frame": 1e3 * median(t["total"]),
+                     "ms": {k: 1e3 * median(t[k]) for k in ("skinning", "rasterize")},
+                     "decode_once_ms": 1e3 * setups[name]["decode_s"], "frames": args.frames,
+                     "warmup_frames": args.warmup, "parameters": setups[name]["parameters"],
+                     "frame_ms": [round(1e3 * v, 2) for v in t["total"]],
+                     "images_finite": finite[name]}
+    return out
+
+
+def evaluate(run: Path, args) -> dict:
+    from gavatar_cl.data import load_subject
+    from gavatar_cl.eval.metrics import evaluate_run
+    from gavatar_cl.train.runs import read_config
+
+    splits = load_subject(read_config(run)["data"], check_images=False).splits
+    out = {}
+    for split in ("test", "novel_pose"):
+        if split in splits:
+            r = evaluate_run(run, split, backend=args.backend, max_frames=args.eval_frames,
+                             grid=False, stage=1)
+            out[split] = {"psnr": r["psnr"], "ssim": r["ssim"], "frames": r["frames"]}
+    return out
+
+
+def dominates(a: tuple, b: tuple) -> bool:
+    """``a`` dominates ``b`` (both maximised in every coordinate)."""
+    return all(x >= y for x, y in zip(a, b, strict=True)) and a != b
+
+
+def pareto_front(points: dict[str, tuple]) -> list[str]:
+    """Names of the non-dominated points (every coordinate maximised)."""
+    return [k for k, p in points.items()
+            if not any(dominates(q, p) for j, q in points.items() if j != k)]
+
+
+def fronts(rows: list[dict]) -> dict:
+    ok = [r for r in rows if math.isfinite(r["test_psnr"])]
+    return {
+        "fps_vs_test_psnr": pareto_front({r["name"]: (r["fps"], r["test_psnr"]) for r in ok}),
+        "train_time_vs_test_psnr": pareto_front(
+            {r["name"]: (-r["budget_s"], r["test_psnr"]) for r in ok}),
+    }
+
+
+def _table(rows: list[dict], fr: dict) -> str:
+    head = (f"{'config':8} {'axis':10} {'UV':>4} {'img':>4} {'MLP':>7} {'ch':>3} "
+            f"{'variant':21} {'Gauss':>6} {'s/iter':>7} {'min':>6} {'budget s':>8} {'FPS':>7} "
+            f"{'test dB':>7} {'novel dB':>8} front")
+    out = [head]
+    for r in rows:
+        c = r["config"]
+        mark = ("F" if r["name"] in fr["fps_vs_test_psnr"] else "-") + \
+               ("T" if r["name"] in fr["train_time_vs_test_psnr"] else "-")
+        novel = f"{r['novel_pose_psnr']:8.2f}" if r["novel_pose_psnr"] is not None else \
+            f"{'-':>8}"
+        out.append(f"{r['name']:8} {r['axis']:10} {c['query_res']:4} {c['image_size']:4} "
+                   f"{c['mlp_depth']}x{c['mlp_width']:<5} {c['feat_channels']:3} "
+                   f"{variant(c):21} {r['num_gaussians']:6} {r['s_per_iter']:7.3f} "
+                   f"{r['s_per_iter_min']:6.3f} {r['budget_s']:8.1f} {r['fps']:7.2f} "
+                   f"{r['test_psnr']:7.2f} {novel} {mark}")
+    return "\n".join(out) + (
+        "\n(front: F on the FPS-vs-test-PSNR front, T on the training-time-vs-test-PSNR "
+        "front; s/iter: median, min: fastest iteration; budget s = median s/iter x "
+        "iterations; FPS: stage-1 animation at the render size, decode cached, median)")
+
+
+def plot(rows: list[dict], fr: dict, path: Path, title: str,
+         base_label: str = "DEMO point") -> Path:
+    """Both panels to a PNG, written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    from gavatar_cl.data import io
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    panels = [(axes[0], "fps", "animation FPS (stage 1, log)", fr["fps_vs_test_psnr"], 1),
+              (axes[1], "budget_s", "training seconds for the budget (log)",
+               fr["train_time_vs_test_psnr"], -1)]
+    for ax, key, xlabel, front, sign in panels:
+        for r in rows:
+            demo, on = r["name"] == "demo", r["name"] in front
+            ax.scatter(r[key], r["test_psnr"], s=220 if demo else 45,
+                       marker="*" if demo else "o", zorder=3,
+                       c="tab:red" if demo else ("tab:blue" if on else "tab:gray"),
+                       edgecolors="tab:blue" if on else "none", linewidths=1.5,
+                       label=base_label if demo else None)
+            ax.annotate(r["name"], (r[key], r["test_psnr"]), textcoords="offset points",
+                        xytext=(6, 5), fontsize=8)
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.margins(0.12)
+        (x0, x1), (y0, _) = ax.get_xlim(), ax.get_ylim()
+        pts = sorted((r[key], r["test_psnr"]) for r in rows if r["name"] in front)
+        if pts:  # the boundary of the region the front dominates, as a staircase
+            if sign > 0:  # more FPS is better: PSNR falls along the front
+                xs, ys = [x0], [pts[0][1]]
+                for (xa, ya), (_, yb) in zip(pts, pts[1:] + [(None, y0)], strict=True):
+                    xs += [xa, xa]
+                    ys += [ya, yb]
+            else:  # fewer seconds are better: PSNR rises along the front
+                xs, ys = [pts[0][0]], [y0]
+                for (xa, ya), (xb, _) in zip(pts, pts[1:] + [(x1, None)], strict=True):
+                    xs += [xa, xb]
+                    ys += [ya, ya]
+            ax.plot(xs, ys, c="tab:blue", lw=1.2, zorder=2, label="Pareto front")
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(bottom=y0)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("test PSNR (dB)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    io.write_bytes(path, buf.getvalue())
+    return path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default=None,
+                   help="a subject folder (default: a reduced generated subject, cached)")
+    p.add_argument("--quick", action="store_true", help="tiny subject, 3 configs (< 1 min)")
+    p.add_argument("--configs", nargs="+", default=None, help="a subset of the configs, by name")
+    p.add_argument("--iters", type=int, default=None,
+                   help="training iterations, the same for every config (default 20; quick 12)")
+    p.add_argument("--scale-warmup", type=int, default=None,
+                   help="scale warm-up iterations (default: a tenth of --iters, at least 1)")
+    p.add_argument("--eval-frames", type=int, default=None,
+                   help="frames evaluated per split (default 4; quick 2)")
+    p.add_argument("--frames", type=int, default=None, help="animation frames measured")
+    p.add_argument("--warmup", type=int, default=None, help="animation frames before those")
+    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
+    p.add_argument("--workdir", default=None, help="where the runs go (default: the cache)")
+    p.add_argument("--json", default=None)
+    p.add_argument("--png", default=None)
+    args = p.parse_args(argv)
+    q = args.quick
+    args.iters = args.iters or (12 if q else 20)
+    if args.scale_warmup is None:
+        args.scale_warmup = max(1, args.iters // 10)
+    args.eval_frames = args.eval_frames or (2 if q else 4)
+    args.frames = args.frames or (6 if q else 40)
+    args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
+    stem = "pareto_quick" if q else "pareto"
+    args.json = Path(args.json or RESULTS / f"{stem}.json")
+    args.png = Path(args.png or args.json.with_suffix(".png"))
+    work = Path(args.workdir or CACHE / f"{stem}_runs")
+
+    env = environment()
+    print_environment(env)
+    t_all = time.perf_counter()
+    if args.data:
+        data = Path(args.data)
+        source = {"source": "given subject", "path": str(data.resolve())}
+    else:
+        t0 = time.perf_counter()
+        data = subject(q)
+        opts = QUICK_SUBJECT if q else SUBJECT
+        source = {"source": "generated reduced subject (cached)", "path": str(data),
+                  "options": opts, "seconds": time.perf_counter() - t0}
+        print(f"data: no --data given: a reduced synthetic default subject ({opts['size']} px, "
+              f"{opts['n_train']} train / {opts['n_test']} test / {opts['n_novel_pose']} "
+              f"novel-pose frames, 1 sample per pixel) in {data} (reused if present)")
+    if args.data:
+        print(f"data: {data}")
+    base = _base(q)
+    configs = QUICK_CONFIGS if q else CONFIGS
+    if args.configs:
+        unknown = set(args.configs) - {n for n, _, _ in configs}
+        if unknown:
+            p.error(f"unknown configs {sorted(unknown)}; known: {[n for n, _, _ in configs]}")
+        configs = [c for c in configs if c[0] in args.configs]
+    print(f"{len(configs)} configurations, one axis at a time around the "
+          f"{'QUICK toy' if q else 'DEMO'} point; stage 1 only, {args.iters} iterations each "
+          f"(scale warm-up {args.scale_warmup}), motion refinement off, LPIPS off; FPS: "
+          f"{args.frames} frames of `{MOTION}` after {args.warmup}; PSNR: first "
+          f"{args.eval_frames} frames of test and novel_pose", flush=True)
+    rows = []
+    for name, axis, change in configs:
+        c = {**base, **change}
+        print(f"  {name}: UV {c['query_res']}, {c['image_size']} px, MLP {c['mlp_depth']}x"
+              f"{c['mlp_width']}, {c['feat_channels']} ch, {variant(c)} ...", flush=True)
+        t0 = time.perf_counter()
+        run = work / name
+        tr = train(data, run, c, args)
+        ev = evaluate(run, args)
+        rows.append({"name": name, "axis": axis, "config": c, "variant": variant(c),
+                     **tr, "test_psnr": ev["test"]["psnr"],
+                     "novel_pose_psnr": ev["novel_pose"]["psnr"] if "novel_pose" in ev else None,
+                     "eval": ev, "run": str(run), "seconds": time.perf_counter() - t0})
+        r = rows[-1]
+        print(f"    {r['s_per_iter']:.3f} s/iter, test {r['test_psnr']:.2f} dB "
+              f"({r['seconds']:.0f} s)", flush=True)
+    print("  animation FPS, all configs taking turns frame by frame ...", flush=True)
+    anim = animation_fps({r["name"]: Path(r["run"]) for r in rows}, args)
+    for r in rows:
+        r["fps"] = anim[r["name"]]["fps"]
+        r["animation"] = anim[r["name"]]
+    lr_step = min(r["lr_first_step_iteration"] for r in rows)
+    if lr_step < args.iters:
+        print(f"  note: few training frames: the learning rate steps x0.1 at iteration "
+              f"{lr_step}, inside the budget")
+    fr = fronts(rows)
+    print(_table(rows, fr))
+    for k, v in fr.items():
+        print(f"Pareto front {k}: {', '.join(v)}")
+    elapsed = time.perf_counter() - t_all
+    title = (f"{'QUICK toy' if q else 'DEMO'} point and one-axis variations: stage 1, "
+             f"{args.iters} iterations each ({env['opencl_device'].split(' (')[0]})")
+    png = plot(rows, fr, args.png, title, "QUICK point" if q else "DEMO point")
+    cmd = " ".join(["python", "bench/pareto.py"] + (argv if argv is not None else sys.argv[1:]))
+    data_out = {
+        "benchmark": "pareto", "command": cmd, "environment": env, "data": source,
+        "base_point": {"name": "QUICK" if q else "DEMO", **base},
+        "protocol": {
+            "training": f"stage 1 only, TrainConfig's defaults on the DEMO schedule "
+                        f"(24 epochs) stopped after {args.iters} iterations (the same for "
+                        f"every config; the first x0.1 LR step: iteration {lr_step}), "
+                        f"batch 1, seed 0, scale warm-up {args.scale_warmup} iterations, "
+                        "motion refinement off, LPIPS off",
+            "iterations": args.iters, "lr_first_step_iteration": lr_step,
+            "scale_warmup_iters": args.scale_warmup,
+            "motion_refinement": False, "lpips": False,
+            "s_per_iter": "median iteration wall time after 2 warm-up iterations",
+            "budget_s": "s_per_iter x iterations (the loop's wall time: wall_s)",
+            "s_per_iter_min": "the fastest iteration after warm-up (least disturbed by load)",
+            "fps": f"stage 1, decode cached once, model.render (skin + rasterize) per frame "
+                   f"of `{MOTION}` at the config's render size, median of {args.frames} "
+                   f"frames after {args.warmup}; the configs take turns frame by frame (order "
+                   f"rotating) so load bursts hit all alike",
+            "psnr": f"evaluate_run, first {args.eval_frames} frames of test and novel_pose, "
+                    f"at the config's render size",
+            "backend": args.backend},
+        "fronts": fr,
+        "fronts_note": "fps_vs_test_psnr maximises FPS and test PSNR; "
+                       "train_time_vs_test_psnr minimises budget_s and maximises test PSNR",
+        "results": rows, "plot": str(png), "seconds": elapsed}
+    out = write_json(args.json, data_out)
+    print(f"wrote {out} and {png} ({elapsed:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
