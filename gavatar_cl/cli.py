@@ -96,7 +96,8 @@ def _model_config(args):
                         feat_res=args.feat_res, mlp_width=args.mlp_width,
                         mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
                         motion_refinement=mr, anisotropic=args.anisotropic,
-                        learn_opacity=args.learn_opacity, encoder_width=args.encoder_width)
+                        learn_opacity=args.learn_opacity, encoder_width=args.encoder_width,
+                        scale_min_texels=args.scale_min)
 
 
 def _print_summary(r: dict) -> None:
@@ -175,6 +176,8 @@ def _add_model_args(p) -> None:
     g.add_argument("--anisotropic", action="store_true",
                    help="three scales and a rotation per Gaussian (paper: isotropic)")
     g.add_argument("--learn-opacity", action="store_true", help="paper: opacity 1")
+    g.add_argument("--scale-min", type=float, default=0.25,
+                   help="smallest scale in texel spacings (0: the paper's; see README)")
     g.add_argument("--motion-refinement", default="auto", choices=["auto", "on", "off"],
                    help="refine per-frame poses in stage 1 (auto: on unless the data's "
                    "poses are ground truth)")

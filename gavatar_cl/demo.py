@@ -36,7 +36,7 @@ def _train_args(out: Path, data: Path, sched: dict, backend: str, lpips: str | N
         feat_channels=sched["feat_channels"], feat_res=sched["feat_res"],
         mlp_width=sched["mlp_width"], mlp_depth=sched["mlp_depth"],
         mlp_skip=sched["mlp_skip"], encoder_width=sched["encoder_width"],
-        anisotropic=False, learn_opacity=False, motion_refinement="auto",
+        anisotropic=False, learn_opacity=False, scale_min=0.25, motion_refinement="auto",
         no_motion_refinement=False, epochs=sched["epochs"],
         stage2_epochs=sched["stage2_epochs"], batch_size=1, scale_warmup=None,
         lpips_weights=lpips, ckpt_every=200, seed=0)

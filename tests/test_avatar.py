@@ -68,8 +68,8 @@ def test_loss_falls_and_psnr_rises(trained):
     assert summary["iterations"] == len(hist) == 90
     first = sum(h["loss"] for h in hist[:6]) / 6
     last = sum(h["loss"] for h in hist[-6:]) / 6
-    # Measured (this machine, OpenCL on PoCL): loss 0.0928 in the first epoch, 0.0630 in
-    # the last; train PSNR 16.47 dB in the first epoch, 18.23 dB in the last (the rate falls
+    # Measured (this machine, OpenCL on PoCL): loss 0.0988 in the first epoch, 0.0652 in
+    # the last; train PSNR 16.15 dB in the first epoch, 18.13 dB in the last (the rate falls
     # x0.1 at epochs 5 and 10, so it plateaus there). The thresholds keep ~2/3 of the gain.
     assert last < 0.8 * first
     psnr_first = sum(h["psnr"] for h in hist[:6]) / 6

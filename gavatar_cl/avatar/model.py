@@ -43,7 +43,12 @@ class AvatarConfig:
     mlp_depth: int = 8
     mlp_skip: int = 5  #: layer that receives the input again (ignored when >= depth)
     offset_scale: float = 0.02  #: the paper's x0.02 on the offset head
-    #: the scale head's sigmoid spans (0, scale_max_texels) texel spacings of the query map
+    #: the scale head's sigmoid spans (scale_min_texels, scale_max_texels) texel spacings of
+    #: the query map. The floor keeps the surface closed: below the render's pixel size a
+    #: splat's size is invisible (the rasterizer's low-pass dilates it), so nothing but the
+    #: scale regulariser acts on it and it shrinks to a point, leaving holes when the avatar
+    #: is rendered larger than it was trained.
+    scale_min_texels: float = 0.25
     scale_max_texels: float = 2.0
     #: refine per-frame poses in stage 1; None: decided by the data (off for ground truth)
     motion_refinement: bool | None = None
@@ -221,8 +226,9 @@ class AvatarModel(nn.Module):
         out = self.mlp(torch.cat([f, uv], -1))
         parts = dict(zip(self.heads, out.split(list(self.heads.values()), -1), strict=True))
         offsets = parts["offset"] * self.config.offset_scale
-        smax = self.config.scale_max_texels * self.spacing
-        scales = torch.sigmoid(parts["scale"]) * smax
+        lo = self.config.scale_min_texels * self.spacing
+        hi = self.config.scale_max_texels * self.spacing
+        scales = lo + torch.sigmoid(parts["scale"]) * (hi - lo)
         if warmup:
             scales = scales * 0 + self.spacing
         colors = torch.sigmoid(parts["color"])
