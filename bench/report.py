@@ -212,8 +212,36 @@ def pareto_section(d: dict) -> list[str]:
     return out
 
 
+def demo_section(d: dict) -> list[str]:
+    """demo.json: the report.json of a ``gavatar demo`` run, copied into bench/results."""
+    m, st, tt = d["metrics"], d["steps_seconds"], d["training_seconds"]
+    out = [f"`gavatar demo` ({d['date'][:10]}, {d['device'].split(' (')[0]}, backend "
+           f"{d['backend']}; {d['gaussians']} Gaussians, "
+           + ", ".join(f"{k} {v}" for k, v in d["schedule"].items()) + "):", "",
+           "| split | stage 1 PSNR | stage 1 SSIM | stage 2 PSNR | stage 2 SSIM |",
+           "|---|---|---|---|---|"]
+    for split in m["1"]:
+        a, b = m["1"][split], m["2"][split]
+        out.append(f"| {split} ({a['frames']} frames) | {a['psnr']:.2f} dB | {a['ssim']:.4f} | "
+                   f"{b['psnr']:.2f} dB | {b['ssim']:.4f} |")
+    anim = d["animation"]
+    out += ["", f"Training: stage 1 {tt['1'] / 60:.1f} min ({d['iterations']['1']} iterations), "
+            f"stage 2 {tt['2'] / 60:.1f} min ({d['iterations']['2']}). Whole demo "
+            f"{st['total'] / 60:.1f} min (" + ", ".join(
+                f"{k} {v / 60:.1f}" for k, v in st.items() if k != "total")
+            + f" min) against the target of {d['target']['minutes']} min and "
+            f"{d['target']['test_psnr_db']} dB test PSNR (the paper: about 30 min on a GPU). "
+            f"Animation at {anim['stage1']['size'][0]}x{anim['stage1']['size'][1]}: stage 1 "
+            f"{anim['stage1']['fps_warm']:.1f} FPS, stage 2 {anim['stage2']['fps_warm']:.1f} FPS "
+            f"(the paper: 35 FPS on an RTX 3090). LPIPS {d['lpips']}."]
+    return out
+
+
 def main() -> int:
     parts = []
+    d = _load("demo")
+    if d:
+        parts += demo_section(d) + [""]
     for name, fn in (("fps", fps_section), ("sort", sort_section), ("skin", skin_section)):
         d = _load(name)
         parts += (fn(d) if d else [f"(no bench/results/{name}.json yet)"]) + [""]

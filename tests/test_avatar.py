@@ -233,3 +233,39 @@ def test_cli_stage2_and_resume(trained, tmp_path, capsys):
     assert "stage" not in capsys.readouterr().out
     assert main(["eval", str(run), "--splits", "test"]) == 0
     assert "stage 2 test: PSNR" in capsys.readouterr().out
+
+
+def test_animate_and_export_after_stage2(trained2, tmp_path):
+    from gavatar_cl.animate import animate_run
+    from gavatar_cl.export.avatar import export_run
+    from gavatar_cl.export.ply import read_ply
+
+    run, _ = trained2
+    r = animate_run(run, "squat", tmp_path / "squat.mp4", n_frames=3, stage=2,
+                    write_frames=False, progress=False)
+    assert r["stage"] == 2 and r["frames"] == 3 and r["fps"] > 0
+    assert (tmp_path / "squat.mp4").stat().st_size > 0
+    e = export_run(run, tmp_path / "a.ply", "squat", frame=1, n_frames=3, stage=2)
+    assert e["stage"] == 2 and len(read_ply(tmp_path / "a.ply")["x"]) == e["gaussians"]
+
+
+def test_demo_quick(tmp_path):
+    """The main job end to end on a toy subject: both stages, eval, animation, report."""
+    from gavatar_cl.demo import run_demo
+
+    r = run_demo(tmp_path, quick=True)
+    run = tmp_path / "run"
+    for s in ("1", "2"):
+        assert set(r["metrics"][s]) == {"test", "novel_pose", "novel_view"}
+        assert all(10 < v["psnr"] < 60 for v in r["metrics"][s].values())
+        assert r["training_seconds"][s] > 0
+    assert r["animation"]["stage1"]["fps"] > 0 and r["animation"]["stage2"]["fps"] > 0
+    text = (run / "report.md").read_text()
+    assert "stage 1 PSNR" in text and "report_curves.png" in text
+    for f in ("report.json", "report_curves.png", "avatar_canonical.ply", "stage2.pt",
+              "animate/novel_pose_stage2.mp4", "animate/turntable.gif"):
+        assert (run / f).stat().st_size > 0, f
+    # Re-running continues: everything is done, so nothing is trained again.
+    mtime = (run / "stage2.pt").stat().st_mtime_ns
+    run_demo(tmp_path, quick=True)
+    assert (run / "stage2.pt").stat().st_mtime_ns == mtime

@@ -43,9 +43,14 @@ def _perm(seed: int, epoch: int, n: int) -> torch.Tensor:
 def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs: int,
         batch_size: int, seed: int, ckpt_every: int, optims: list[Optim], step: StepFn,
         ckpt: Path, history_file: Path, log: Log, resume: bool, progress: bool,
-        stop_after: int | None, extra_state: dict | None = None) -> dict:
+        stop_after: int | None, extra_state: dict | None = None,
+        lr_warmup: int = 0) -> dict:
     """Run (or resume) one stage. Returns a summary dict; raises :class:`TrainingError` on
-    a non-finite loss, naming the iteration and the last good checkpoint."""
+    a non-finite loss, naming the iteration and the last good checkpoint.
+
+    ``lr_warmup``: the first iterations' learning rates ramp linearly up to the schedule's
+    (Adam's first steps are full-sized whatever the gradient, which would knock a trained
+    network off its optimum when a new stage starts)."""
     from tqdm import tqdm
 
     iters_per_epoch = -(-n_frames // batch_size)
@@ -105,8 +110,14 @@ def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs:
                 o.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             t2 = time.perf_counter()
+            ramp = min(1.0, (it + 1) / lr_warmup) if lr_warmup else 1.0
             for o in optims:
+                saved = [g["lr"] for g in o.optimizer.param_groups]
+                for g in o.optimizer.param_groups:
+                    g["lr"] *= ramp
                 o.optimizer.step()
+                for g, lr in zip(o.optimizer.param_groups, saved, strict=True):
+                    g["lr"] = lr  # the scheduler's state stays as if unramped
             t3 = time.perf_counter()
             it += 1
             if it % iters_per_epoch == 0:

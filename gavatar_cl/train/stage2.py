@@ -50,6 +50,7 @@ class Stage2Config:
     w_scale: float = 0.03
     w_feature: float = 1.0  #: on the pose-conditioned feature tensor
     w_pose_feature: float = 10.0
+    lr_warmup: int = 100  #: iterations of linear learning-rate ramp (stage 2 starts trained)
     ckpt_every: int = 200
     seed: int = 0
 
@@ -175,4 +176,5 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     return fit(stage=2, run=out, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=cfg2.seed, ckpt_every=cfg2.ckpt_every,
                optims=optims, step=step, ckpt=ck2, history_file=history_path(out, 2),
-               log=log, resume=resume, progress=progress, stop_after=stop_after)
+               log=log, resume=resume, progress=progress, stop_after=stop_after,
+               lr_warmup=min(cfg2.lr_warmup, e * -(-n // train_cfg.batch_size)))
