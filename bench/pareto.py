@@ -312,7 +312,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="tiny subject, 3 configs (< 1 min)")
     p.add_argument("--configs", nargs="+", default=None, help="a subset of the configs, by name")
     p.add_argument("--iters", type=int, default=None,
-                   help="training iterations, the same for every config (default 20; quick 12)")
+                   help="training iterations, the same for every config (default 150; quick 12)")
     p.add_argument("--scale-warmup", type=int, default=None,
                    help="scale warm-up iterations (default: a tenth of --iters, at least 1)")
     p.add_argument("--eval-frames", type=int, default=None,
@@ -325,7 +325,7 @@ def main(argv=None) -> int:
     p.add_argument("--png", default=None)
     args = p.parse_args(argv)
     q = args.quick
-    args.iters = args.iters or (12 if q else 20)
+    args.iters = args.iters or (12 if q else 150)
     if args.scale_warmup is None:
         args.scale_warmup = max(1, args.iters // 10)
     args.eval_frames = args.eval_frames or (2 if q else 4)

@@ -143,7 +143,11 @@ def test_mismatched_checkpoint_refused(trained, tmp_path):
 
 # -- stage 2 ---------------------------------------------------------------------------------
 def test_stage2_starts_at_stage1(trained):
-    """The encoder's last layer starts at zero: stage 2's first avatar is stage 1's."""
+    """The encoder's last layer starts at std 1e-4: stage 2's first avatar is stage 1's.
+
+    Pose features are then O(1e-4) and move colours and positions by at most that times
+    the decoder's gain (measured 5e-5 and 2e-6); the bounds below hold that with margin,
+    while a default-initialised last layer (std ~0.1) fails them by orders of magnitude."""
     model, cfg, subject = load_run(trained[0], stage=1)
     sp = subject["test"]
     pose = torch.as_tensor(sp.body_pose, dtype=torch.float32).reshape(len(sp), -1, 3)[:1]
@@ -153,8 +157,9 @@ def test_stage2_starts_at_stage1(trained):
         model.use_pose_encoder = True
         b = model.posed(pose, trans)
     assert b.decoded.pose_features is not None and a.decoded.pose_features is None
-    torch.testing.assert_close(b.means, a.means, rtol=0, atol=1e-6)
-    torch.testing.assert_close(b.decoded.colors[0], a.decoded.colors[0], rtol=0, atol=1e-6)
+    assert float(b.decoded.pose_features.abs().max()) < 1e-3
+    torch.testing.assert_close(b.means, a.means, rtol=0, atol=1e-4)
+    torch.testing.assert_close(b.decoded.colors[0], a.decoded.colors[0], rtol=0, atol=1e-3)
 
 
 def test_stage2_trains_on_stage1_output(trained, trained2):

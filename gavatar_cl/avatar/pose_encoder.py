@@ -25,10 +25,15 @@ class PoseEncoder(nn.Module):
         width: channels at full resolution.
         depth: down-sampling steps (the map side must divide by ``2**depth``).
     Input [B, 3, R, R] position maps (metres, zero off the UV islands); output [B, C, R, R].
-    The last layer starts at zero, so stage 2 begins exactly at stage 1's avatar.
+    The last layer starts near zero (``init_std``), so stage 2 begins at stage 1's avatar;
+    not at exactly zero: that would leave every inner layer without a gradient until the
+    last one had grown, and Adam, whose steps are normalised by the gradients seen so far,
+    would then move them all at full rate at once (measured: the pose features blew up to
+    ~500 within 40 iterations of the learning-rate ramp's end).
     """
 
-    def __init__(self, out_channels: int, width: int = 16, depth: int = 3):
+    def __init__(self, out_channels: int, width: int = 16, depth: int = 3,
+                 init_std: float = 1e-4):
         super().__init__()
         self.depth = depth
         chans = [width * 2 ** i for i in range(depth + 1)]
@@ -37,7 +42,7 @@ class PoseEncoder(nn.Module):
         self.up = nn.ModuleList(
             [_block(chans[i + 1] + chans[i], chans[i]) for i in reversed(range(depth))])
         self.out = nn.Conv2d(width, out_channels, 1)
-        nn.init.zeros_(self.out.weight)
+        nn.init.normal_(self.out.weight, std=init_std)
         nn.init.zeros_(self.out.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

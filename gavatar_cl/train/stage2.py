@@ -3,9 +3,10 @@
 First the between-stage export (``RUN/export/{split}.npz``) for the train *and* test
 splits: the poses stage 2 sees (the train split's *refined* poses from stage 1's
 embeddings; the data's poses elsewhere) and their UV position maps. The original read the
-unrefined poses and prepared no test split. Then the encoder (lr 3e-3) and the decoder
-(lr 3e-4) train with the feature tensor and the poses frozen, under every loss term of
-stage 1 (the original dropped the scale and feature terms here) plus the pose-feature L2.
+unrefined poses and prepared no test split. Then the encoder and the decoder (lr 3e-4
+each; the paper's 3e-3 for the encoder diverged here) train with the feature tensor and
+the poses frozen, under every loss term of stage 1 (the original dropped the scale and
+feature terms here) plus the pose-feature L2.
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ class Stage2Config:
 
     epochs: int = 10
     lr_network: float = 3e-4
-    lr_encoder: float = 3e-3
+    #: the paper's 3e-3 made the pose features diverge here (to ~3000 within 150
+    #: iterations, stage-2 test PSNR 22 dB); 1e-3 showed the start of it; 3e-4 is stable
+    lr_encoder: float = 3e-4
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2
