@@ -29,7 +29,6 @@ and schedule), not with a fully trained one.
 from __future__ import annotations
 
 import argparse
-import io as _io
 import math
 import shutil
 import sys
@@ -42,6 +41,7 @@ from common import RESULTS, ensure_importable, environment, median, print_enviro
 ensure_importable()
 
 import torch  # noqa: E402
+from scenes import cached_subject  # noqa: E402
 
 CACHE = RESULTS / "cache"  # gitignored
 MOTION = "walk"
@@ -91,20 +91,10 @@ def variant(c: dict) -> str:
 
 def subject(quick: bool, cache: Path = CACHE) -> Path:
     """A reduced synthetic default subject, generated into ``cache`` (reused if present)."""
-    import hashlib
-    import json
+    from gavatar_cl.data.synth import SynthConfig
 
-    from gavatar_cl.data.synth import SynthConfig, SynthError, generate
-
-    cfg = SynthConfig(**(QUICK_SUBJECT if quick else SUBJECT))
-    key = hashlib.sha1(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:10]
-    out = cache / f"pareto_subject_{cfg.size}px_{cfg.n_train}f_{key}"
-    try:
-        generate(out, cfg, progress=False)
-    except SynthError:  # made by another version of the generator: make it again
-        shutil.rmtree(out)
-        generate(out, cfg, progress=False)
-    return out
+    return cached_subject(SynthConfig(**(QUICK_SUBJECT if quick else SUBJECT)), cache,
+                          "pareto_subject")
 
 
 def train(data: Path, run: Path, c: dict, args) -> dict:
@@ -298,10 +288,7 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
         ax.legend(loc="best", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    io.write_bytes(path, buf.getvalue())
+    io.write_figure(path, fig, dpi=110)
     return path
 
 

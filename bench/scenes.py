@@ -86,25 +86,32 @@ def demo_model_config(quick: bool = False):
                                              "encoder_width")})
 
 
-def small_subject(size: int, n_train: int, n_test: int, cache: Path = CACHE) -> Path:
-    """A small synthetic default subject (gavatar_cl.data.synth.generate), cached under
-    ``cache`` by its options: one sample per pixel, no novel splits."""
+def cached_subject(cfg, cache: Path = CACHE, prefix: str = "subject") -> Path:
+    """The synthetic subject of ``cfg`` (a gavatar_cl.data.synth.SynthConfig), generated
+    once into ``cache`` under a name keyed by its options, and reused."""
     import hashlib
     import json
     import shutil
 
-    from gavatar_cl.data.synth import SynthConfig, SynthError, generate
+    from gavatar_cl.data.synth import SynthError, generate
 
-    cfg = SynthConfig(size=size, n_train=n_train, n_test=n_test, n_novel_pose=0,
-                      n_novel_view=0, supersample=1, texture_size=min(1024, 2 * size))
     key = hashlib.sha1(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:10]
-    out = cache / f"subject_{size}px_{n_train}f_{key}"
+    out = cache / f"{prefix}_{cfg.size}px_{cfg.n_train}f_{key}"
     try:
         generate(out, cfg, progress=False)
     except SynthError:  # made by another version of the generator: make it again
         shutil.rmtree(out)
         generate(out, cfg, progress=False)
     return out
+
+
+def small_subject(size: int, n_train: int, n_test: int, cache: Path = CACHE) -> Path:
+    """A small synthetic default subject, cached: one sample per pixel, no novel splits."""
+    from gavatar_cl.data.synth import SynthConfig
+
+    return cached_subject(SynthConfig(size=size, n_train=n_train, n_test=n_test,
+                                      n_novel_pose=0, n_novel_view=0, supersample=1,
+                                      texture_size=min(1024, 2 * size)), cache)
 
 
 def short_run(out: Path, data: Path, *, image_size: int, quick: bool = False,

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io as _io
 import json
 import math
 import shutil
@@ -305,10 +304,7 @@ def plot(curve: dict, path: Path, title: str) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    io.write_bytes(path, buf.getvalue())  # atomic: temp file + os.replace
+    io.write_figure(path, fig)  # atomic: temp file + os.replace
     return path
 
 

@@ -150,7 +150,6 @@ def _cpus() -> int:
 
 def _plot(run: Path, path: Path) -> None:
     """Train PSNR against training time for both stages, test PSNR per stage as points."""
-    import io as _io
 
     import matplotlib
     matplotlib.use("Agg")
@@ -180,10 +179,7 @@ def _plot(run: Path, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    io.write_bytes(path, buf.getvalue())
+    io.write_figure(path, fig)
 
 
 def _markdown(r: dict, run: Path) -> str:
