@@ -220,7 +220,8 @@ def demo_section(d: dict) -> list[str]:
            + ", ".join(f"{k} {v}" for k, v in d["schedule"].items()) + "):", "",
            "| split | stage 1 PSNR | stage 1 SSIM | stage 2 PSNR | stage 2 SSIM |",
            "|---|---|---|---|---|"]
-    for split in m["1"]:
+    order = ("test", "novel_pose", "novel_view")  # the JSON's keys are sorted
+    for split in sorted(m["1"], key=lambda k: order.index(k) if k in order else len(order)):
         a, b = m["1"][split], m["2"][split]
         out.append(f"| {split} ({a['frames']} frames) | {a['psnr']:.2f} dB | {a['ssim']:.4f} | "
                    f"{b['psnr']:.2f} dB | {b['ssim']:.4f} |")
