@@ -15,6 +15,7 @@ import torch
 
 from gavatar_cl.body.model import BodyModel
 from gavatar_cl.data import motions
+from gavatar_cl.data.dataset import read_pose_file
 
 #: Frames of one procedural motion when none is asked for: ~2 s at 25 fps, enough to read
 #: the motion; ``novel_pose`` plays the four motions, so it gets four times as many.
@@ -44,13 +45,6 @@ def motion_label(spec: str | os.PathLike) -> str:
     return spec if is_motion_name(spec) else Path(spec).stem
 
 
-def rest_floor(body: BodyModel) -> float:
-    """Lowest point of the rest template along the up axis: the floor height the synthetic
-    subjects record in ``metadata.json`` (``floor_height``)."""
-    axis = "xyz".index(body.up_axis)
-    return float(body.vertices[:, axis].min())
-
-
 def load_motion(spec: str | os.PathLike, body: BodyModel, n_frames: int | None = None, *,
                 floor: float | None = None, static_frames: int | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,7 +61,8 @@ def load_motion(spec: str | os.PathLike, body: BodyModel, n_frames: int | None =
             over its four; default 48 each), or the first ``n_frames`` of a file (default:
             all of them).
         floor: height of the floor along the up axis; procedural motions are grounded on
-            it (lowest vertex on the floor each frame). Default: :func:`rest_floor`.
+            it (lowest vertex on the floor each frame). Default:
+            :func:`gavatar_cl.data.motions.rest_floor`.
         static_frames: frames of a static pose when ``n_frames`` is None (default 1).
     Raises:
         MotionError: unknown name, unreadable file, missing key, wrong shape or joint
@@ -101,7 +96,7 @@ def _named(name: str, body: BodyModel, n_frames, floor, static_frames):
     # float32 like the stored truth of the synthetic splits; ground in the body's dtype.
     pose32 = torch.as_tensor(pose, dtype=torch.float32)
     trans, _ = motions.ground(body, pose32.to(body.dtype),
-                              rest_floor(body) if floor is None else float(floor))
+                              motions.rest_floor(body) if floor is None else float(floor))
     return pose32.contiguous(), trans.float().contiguous()
 
 
@@ -109,21 +104,9 @@ def _read(path: Path) -> dict:
     if not path.is_file():
         raise MotionError(f"{path}: no such pose file")
     try:
-        if path.suffix.lower() == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                return {k: np.asarray(z[k]) for k in z.files}
-        raw = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # a truncated or foreign file: say so, with the cause
-        raise MotionError(f"{path}: unreadable pose file ({type(exc).__name__}: {exc})") \
-            from None
-    if not isinstance(raw, dict):
-        raise MotionError(f"{path}: expected a dict with `body_pose` and `trans`, got "
-                          f"{type(raw).__name__}")
-    try:
-        return {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
-                for k, v in raw.items()}
-    except (TypeError, ValueError) as exc:
-        raise MotionError(f"{path}: values must be arrays or tensors ({exc})") from None
+        return read_pose_file(path)
+    except ValueError as exc:
+        raise MotionError(str(exc)) from None
 
 
 def load_pose_file(path: str | os.PathLike, body: BodyModel, n_frames: int | None = None

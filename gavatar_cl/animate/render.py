@@ -37,30 +37,16 @@ FORMATS = ("mp4", "gif")
 _UP = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
-def load_run_stage(run: str | os.PathLike, stage: int | None = None, data=None):
-    """(model, config, subject) of a run's ``stage`` (None: the latest trained)."""
-    from gavatar_cl.train import load_run
-
-    return load_run(run, data=data, stage=None if stage is None else int(stage))
-
-
-def run_stage(model, cfg: dict) -> int:
-    """The stage a loaded run renders (``load_run`` records it in the config)."""
-    return int(cfg.get("stage") or (2 if getattr(model, "use_pose_encoder", False) else 1))
-
-
 def subject_camera(subject, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(K [3, 3] at ``size`` x ``size``, world-to-camera [4, 4]) of the subject's camera:
     the test split's (the training camera's, for a subject without one), first frame.
 
-    K is rescaled per axis like :func:`gavatar_cl.train.stage1.split_tensors`, so a render
-    at the run's image size matches what training saw."""
-    name = "test" if "test" in subject.splits else "train"
-    sp = subject[name]
-    h, w = sp.image_size
-    K = torch.as_tensor(sp.intrinsic, dtype=torch.float64).clone()
-    K[0] *= size / w
-    K[1] *= size / h
+    K is rescaled as for training (:func:`gavatar_cl.train.runs.scaled_intrinsics`), so a
+    render at the run's image size matches what training saw."""
+    from gavatar_cl.train.runs import scaled_intrinsics
+
+    sp = subject["test" if "test" in subject.splits else "train"]
+    K = scaled_intrinsics(sp, size)
     E = torch.as_tensor(np.asarray(sp.extrinsics)[0] if np.ndim(sp.extrinsics) == 3
                         else sp.extrinsics, dtype=torch.float64)
     return K, E
@@ -213,7 +199,9 @@ def animate_run(run: str | os.PathLike, motion: str | os.PathLike,
     if size is not None and not (isinstance(size, int) and 16 <= size <= 4096):
         raise ValueError(f"size must be an integer in [16, 4096], got {size!r}")
     run = Path(run)
-    model, cfg, subject = load_run_stage(run, stage, data)
+    from gavatar_cl.train import load_run
+
+    model, cfg, subject = load_run(run, data=data, stage=stage)
     body = model.body
     be = _backend.resolve(backend or cfg.get("backend"))
     s = int(size or cfg["image_size"])
@@ -236,7 +224,7 @@ def animate_run(run: str | os.PathLike, motion: str | os.PathLike,
     else:
         ext = E[None].expand(n, 4, 4)
     bg = tuple(c / 255 for c in subject.metadata.get("background", (255, 255, 255)))
-    st = run_stage(model, cfg)
+    st = cfg["stage"]
 
     writer = _VideoFile(video, fps, (s, s)) if fmt == "mp4" else None
     gif_frames: list[np.ndarray] = []

@@ -174,21 +174,35 @@ class Subject:
 
 
 # -- reading ---------------------------------------------------------------------------------
-def _read_pose_file(path: Path, problems: list[str]) -> dict | None:
+def read_pose_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The arrays of a pose file: ``.pth``/``.pt`` (a ``torch.save`` dict, read with
+    ``weights_only=True``) or ``.npz``. Raises ValueError naming the file and the cause."""
+    path = Path(path)
     try:
-        if path.suffix == ".pth":
+        if path.suffix.lower() in (".pth", ".pt"):
             import torch
 
             raw = torch.load(path, map_location="cpu", weights_only=True)
-            if not isinstance(raw, dict):
-                problems.append(f"{path}: expected a dict of tensors, got {type(raw).__name__}")
-                return None
-            return {k: np.asarray(v.detach().numpy() if hasattr(v, "detach") else v)
-                    for k, v in raw.items()}
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception as exc:  # noqa: BLE001 - reported with the rest
-        problems.append(f"{path}: unreadable pose file ({type(exc).__name__}: {exc})")
+        else:
+            with np.load(path, allow_pickle=False) as z:
+                return {k: np.asarray(z[k]) for k in z.files}
+    except Exception as exc:  # a truncated or foreign file: say so, with the cause
+        raise ValueError(f"{path}: unreadable pose file ({type(exc).__name__}: {exc})") \
+            from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a dict of tensors, got {type(raw).__name__}")
+    try:
+        return {k: np.asarray(v.detach().cpu().numpy() if hasattr(v, "detach") else v)
+                for k, v in raw.items()}
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: values must be arrays or tensors ({exc})") from None
+
+
+def _read_pose_file(path: Path, problems: list[str]) -> dict | None:
+    try:
+        return read_pose_file(path)
+    except ValueError as exc:  # reported with the rest
+        problems.append(str(exc))
         return None
 
 

@@ -208,6 +208,12 @@ def novel_poses(rig: Rig, n: int, motions=NOVEL_MOTIONS, yaw_deg: float = -25.0)
     return pose
 
 
+def rest_floor(body: BodyModel) -> float:
+    """Lowest point of the rest template along the up axis: the floor height the synthetic
+    subjects stand on (``floor_height`` in ``metadata.json``)."""
+    return float(body.vertices[:, "xyz".index(body.up_axis)].min())
+
+
 def ground(body: BodyModel, pose: torch.Tensor, floor: float,
            chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
     """(translation [N, 3], posed vertices [N, V, 3]) putting each frame's lowest vertex on

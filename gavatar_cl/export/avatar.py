@@ -63,9 +63,9 @@ def export_run(run: str | os.PathLike, out: str | os.PathLike,
     """
     from gavatar_cl import backend as _backend
     from gavatar_cl.animate.motion import MotionError, load_motion
-    from gavatar_cl.animate.render import load_run_stage, run_stage
+    from gavatar_cl.train import load_run
 
-    model, cfg, subject = load_run_stage(run, stage, data)
+    model, cfg, subject = load_run(run, data=data, stage=stage)
     be = _backend.resolve(backend or cfg.get("backend"))
     if str(motion) == CANONICAL:
         g = avatar_gaussians(model, backend=be)
@@ -81,4 +81,4 @@ def export_run(run: str | os.PathLike, out: str | os.PathLike,
     n = write_ply(out, g["means"], g["colors"], g["scales"], g["rotations"], g["opacities"],
                   sh_degree=sh_degree)
     return {"path": str(Path(out)), "gaussians": n, "motion": str(motion),
-            "frame": None if str(motion) == CANONICAL else frame, "stage": run_stage(model, cfg)}
+            "frame": None if str(motion) == CANONICAL else frame, "stage": cfg["stage"]}

@@ -13,7 +13,13 @@ import torch
 
 from gavatar_cl.data import io
 from gavatar_cl.eval.metrics import psnr
-from gavatar_cl.train.runs import Log, TrainingError, read_checkpoint, write_checkpoint
+from gavatar_cl.train.runs import (
+    Log,
+    TrainingError,
+    model_config_dict,
+    read_checkpoint,
+    write_checkpoint,
+)
 
 #: One iteration: (frame indices, iteration, epoch) -> (prediction [B,3,H,W], truth,
 #: {term: (weight, value)}, {phase: seconds}).
@@ -72,8 +78,6 @@ def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs:
 
     def save(iteration: int) -> None:
         nonlocal last_good
-        from gavatar_cl.train.runs import model_config_dict
-
         write_checkpoint(ckpt, {
             "stage": stage, "iteration": iteration, "total_iterations": total,
             "model": model.state_dict(),

@@ -14,6 +14,7 @@ A run folder holds::
 
 from __future__ import annotations
 
+import dataclasses
 import io as _io
 import json
 import os
@@ -50,6 +51,15 @@ def read_config(run: str | os.PathLike) -> dict:
         raise TrainingError(f"{run}: not a training run (config.json: {exc})") from None
 
 
+def scaled_intrinsics(split, size: int) -> torch.Tensor:
+    """A split's K [3, 3] (float64) for renders of ``size`` x ``size``, rescaled per axis."""
+    h, w = split.image_size
+    K = torch.as_tensor(split.intrinsic, dtype=torch.float64).clone()
+    K[0] *= size / w
+    K[1] *= size / h
+    return K
+
+
 def split_tensors(split, size: int, num_joints: int):
     """(images [N,3,S,S] in [0,1], K [3,3] at size S, extrinsics [4,4] or [N,4,4],
     pose [N,J,3], trans [N,3]) of a dataset split, resized to ``size``."""
@@ -59,9 +69,7 @@ def split_tensors(split, size: int, num_joints: int):
         imgs = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA)
                          for im in imgs])
     images = torch.from_numpy(imgs).float().permute(0, 3, 1, 2) / 255
-    K = torch.as_tensor(split.intrinsic, dtype=torch.float64).clone()
-    K[0] *= size / w
-    K[1] *= size / h
+    K = scaled_intrinsics(split, size)
     ext = torch.as_tensor(split.extrinsics, dtype=torch.float64)
     if ext.ndim == 3 and (ext.shape[0] == 1 or bool((ext == ext[:1]).all())):
         ext = ext[0]  # a static camera
@@ -113,8 +121,6 @@ def read_checkpoint(path: Path, model: AvatarModel | None = None, stage: int | N
 
 
 def model_config_dict(cfg: AvatarConfig) -> dict:
-    import dataclasses
-
     return dataclasses.asdict(cfg)
 
 
