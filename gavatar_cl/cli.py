@@ -107,38 +107,17 @@ def _print_summary(r: dict) -> None:
           f"per iteration: " + ", ".join(f"{k} {v * 1000:.1f} ms" for k, v in t.items()))
 
 
-def train_run(args) -> list[dict]:
-    """Stage 1, the export and stage 2 as ``args.stage`` asks, resuming where a run stopped.
-    Returns the summaries of the stages trained."""
-    from gavatar_cl.train import runs
-    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
-    from gavatar_cl.train.stage2 import Stage2Config, train_stage2
+def _stage_configs(args):
+    """(TrainConfig, Stage2Config) of ``gavatar train``'s options."""
+    from gavatar_cl.train.stage1 import TrainConfig
+    from gavatar_cl.train.stage2 import Stage2Config
 
-    out, summaries = args.out, []
-    stages = {"1": [1], "2": [2], "all": [1, 2]}[args.stage]
-    if 1 in stages:
-        tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
-                         image_size=args.image_size, ckpt_every=args.ckpt_every,
-                         seed=args.seed, scale_warmup_iters=args.scale_warmup,
-                         lpips_weights=args.lpips_weights)
-        done = False
-        if args.resume and runs.checkpoint_path(out, 1).is_file():
-            ck = runs.read_checkpoint(runs.checkpoint_path(out, 1))
-            done = ck["iteration"] >= ck["total_iterations"]
-        if not done:
-            summaries.append(train_stage1(args.data, out, tc, _model_config(args),
-                                          resume=args.resume, progress=not args.quiet))
-    if 2 in stages:
-        c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every,
-                          seed=args.seed, lpips_weights=args.lpips_weights)
-        done = False
-        if args.resume and runs.checkpoint_path(out, 2).is_file():
-            ck = runs.read_checkpoint(runs.checkpoint_path(out, 2))
-            done = ck["iteration"] >= ck["total_iterations"]
-        if not done:
-            summaries.append(train_stage2(out, c2, resume=args.resume,
-                                          progress=not args.quiet))
-    return summaries
+    tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
+                     image_size=args.image_size, ckpt_every=args.ckpt_every, seed=args.seed,
+                     scale_warmup_iters=args.scale_warmup, lpips_weights=args.lpips_weights)
+    c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
+                      lpips_weights=args.lpips_weights)
+    return tc, c2
 
 
 def _train(args) -> int:
@@ -149,8 +128,13 @@ def _train(args) -> int:
         print("gavatar train: --stage 2 continues a run's stage 1 (its data is in "
               "RUN/config.json); leave out --data", file=sys.stderr)
         return 2
+    from gavatar_cl.train.pipeline import train_stages
+
+    tc, c2 = _stage_configs(args)
+    stages = {"1": [1], "2": [2], "all": [1, 2]}[args.stage]
     try:
-        for r in train_run(args):
+        for r in train_stages(args.out, args.data, stages, tc, _model_config(args), c2,
+                              resume=args.resume, progress=not args.quiet):
             _print_summary(r)
         if args.eval:
             from gavatar_cl.eval.metrics import main_eval
@@ -163,20 +147,23 @@ def _train(args) -> int:
 
 
 def _add_model_args(p) -> None:
+    from gavatar_cl.avatar.model import AvatarConfig
+
+    d = AvatarConfig()  # the defaults live there, once
     g = p.add_argument_group("model")
-    g.add_argument("--query-res", type=int, default=128, help="UV query resolution")
-    g.add_argument("--feat-channels", type=int, default=64)
-    g.add_argument("--feat-res", type=int, default=128,
+    g.add_argument("--query-res", type=int, default=d.query_res, help="UV query resolution")
+    g.add_argument("--feat-channels", type=int, default=d.feat_channels)
+    g.add_argument("--feat-res", type=int, default=d.feat_res,
                    help="feature tensor and position map side")
-    g.add_argument("--mlp-width", type=int, default=128)
-    g.add_argument("--mlp-depth", type=int, default=8)
-    g.add_argument("--mlp-skip", type=int, default=5)
-    g.add_argument("--encoder-width", type=int, default=16,
+    g.add_argument("--mlp-width", type=int, default=d.mlp_width)
+    g.add_argument("--mlp-depth", type=int, default=d.mlp_depth)
+    g.add_argument("--mlp-skip", type=int, default=d.mlp_skip)
+    g.add_argument("--encoder-width", type=int, default=d.encoder_width,
                    help="stage 2's UNet channels at full resolution")
     g.add_argument("--anisotropic", action="store_true",
                    help="three scales and a rotation per Gaussian (paper: isotropic)")
     g.add_argument("--learn-opacity", action="store_true", help="paper: opacity 1")
-    g.add_argument("--scale-min", type=float, default=0.25,
+    g.add_argument("--scale-min", type=float, default=d.scale_min_texels,
                    help="smallest scale in texel spacings (0: the paper's; see README)")
     g.add_argument("--motion-refinement", default="auto", choices=["auto", "on", "off"],
                    help="refine per-frame poses in stage 1 (auto: on unless the data's "

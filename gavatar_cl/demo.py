@@ -8,7 +8,6 @@ Re-running continues where a killed demo stopped: every step skips what is alrea
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import time
@@ -28,18 +27,21 @@ QUICK_SUBJECT = dict(size=64, n_train=8, n_test=4, n_novel_pose=4, n_novel_view=
                      supersample=1)
 
 
-def _train_args(out: Path, data: Path, sched: dict, backend: str, lpips: str | None,
-                resume: bool) -> argparse.Namespace:
-    return argparse.Namespace(
-        out=out, data=data, stage="all", resume=resume, quiet=False, backend=backend,
-        image_size=sched["image_size"], query_res=sched["query_res"],
-        feat_channels=sched["feat_channels"], feat_res=sched["feat_res"],
-        mlp_width=sched["mlp_width"], mlp_depth=sched["mlp_depth"],
-        mlp_skip=sched["mlp_skip"], encoder_width=sched["encoder_width"],
-        anisotropic=False, learn_opacity=False, scale_min=0.25, motion_refinement="auto",
-        no_motion_refinement=False, epochs=sched["epochs"],
-        stage2_epochs=sched["stage2_epochs"], batch_size=1, scale_warmup=None,
-        lpips_weights=lpips, ckpt_every=200, seed=0)
+_MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip",
+               "encoder_width")
+
+
+def _configs(sched: dict, backend: str, lpips: str | None):
+    """(TrainConfig, AvatarConfig, Stage2Config) of a schedule; the rest at their defaults
+    (motion refinement decided by the data)."""
+    from gavatar_cl.avatar.model import AvatarConfig
+    from gavatar_cl.train.stage1 import TrainConfig
+    from gavatar_cl.train.stage2 import Stage2Config
+
+    return (TrainConfig(epochs=sched["epochs"], backend=backend,
+                        image_size=sched["image_size"], lpips_weights=lpips),
+            AvatarConfig(**{k: sched[k] for k in _MODEL_KEYS}),
+            Stage2Config(epochs=sched["stage2_epochs"], lpips_weights=lpips))
 
 
 def _stage_seconds(run: Path, stage: int) -> float | None:
@@ -56,11 +58,11 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
              data: str | Path | None = None) -> dict:
     """Run (or continue) the demo in ``workdir``; returns the report dict."""
     from gavatar_cl.animate import animate_run
-    from gavatar_cl.cli import train_run
     from gavatar_cl.data import load_subject
     from gavatar_cl.data.synth import SynthConfig, generate
     from gavatar_cl.eval.metrics import main_eval
     from gavatar_cl.export.avatar import export_run
+    from gavatar_cl.train.pipeline import train_stages
     from gavatar_cl.train.runs import checkpoint_path, read_checkpoint, read_config
 
     work = Path(workdir)
@@ -84,8 +86,7 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
     resume = (run / "config.json").is_file()
     if resume:
         old = read_config(run)
-        want = {k: sched[k] for k in ("query_res", "feat_channels", "feat_res", "mlp_width",
-                                      "mlp_depth", "mlp_skip", "encoder_width")}
+        want = {k: sched[k] for k in _MODEL_KEYS}
         have = {k: old["model"].get(k) for k in want}
         if have != want or old["train"]["epochs"] != sched["epochs"]:
             raise SystemExit(f"gavatar demo: {run} holds another configuration ({have}); "
@@ -93,7 +94,8 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
     print(f"[demo] training {run} (backend {backend})"
           + (" — continuing the stopped run" if resume else ""))
     t = time.perf_counter()
-    train_run(_train_args(run, subj, sched, backend, lpips_weights, resume))
+    tc, mc, c2 = _configs(sched, backend, lpips_weights)
+    train_stages(run, subj, [1, 2], tc, mc, c2, resume=resume)
     steps["training"] = time.perf_counter() - t
 
     # 3. Evaluation after each stage.

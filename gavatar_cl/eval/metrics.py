@@ -62,7 +62,7 @@ def write_grid(path: str | os.PathLike, truth: torch.Tensor, render: torch.Tenso
 def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | None = None,
                  data: str | os.PathLike | None = None, grid: bool = True,
                  max_frames: int | None = None, stage: int | None = None,
-                 lpips_weights: str | None = None) -> dict:
+                 lpips_weights: str | None = None, loaded: tuple | None = None) -> dict:
     """Render a trained run's avatar for every frame of ``split`` (test / novel_pose /
     novel_view / train) with the split's poses and cameras, and compare with the images.
 
@@ -71,12 +71,14 @@ def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | 
     pose encoder. ``lpips_weights``: a local LPIPS file adds LPIPS (inputs normalised to
     [-1, 1] as LPIPS expects). Returns {"split", "stage", "frames", "psnr", "ssim",
     ["lpips",] "psnr_per_frame"}; writes ``RUN/eval/stage{N}/{split}.json`` and
-    ``{split}_grid.png``.
+    ``{split}_grid.png``. ``loaded``: the ``(model, cfg, subject)`` of
+    :func:`gavatar_cl.train.load_run` for this run and stage, to evaluate several splits
+    with one load.
     """
     from gavatar_cl.train.runs import load_run, split_tensors
 
     run = Path(run)
-    model, cfg, subject = load_run(run, data=data, stage=stage)
+    model, cfg, subject = loaded or load_run(run, data=data, stage=stage)
     stage = cfg["stage"]
     size = cfg["image_size"]
     if split not in subject.splits:
@@ -117,18 +119,16 @@ def main_eval(run: str, splits: list[str] | None = None, backend: str | None = N
               quiet: bool = False) -> dict:
     """Evaluate ``run`` on each split (default: every split of the subject but train);
     print and return {split: metrics}; writes ``RUN/eval/stage{N}/metrics.json``."""
-    from gavatar_cl.train.runs import latest_stage, read_config
+    from gavatar_cl.train.runs import load_run
 
-    if stage is None:
-        stage = latest_stage(run)
+    loaded = load_run(run, stage=stage)
+    stage = loaded[1]["stage"]
     if splits is None:
-        from gavatar_cl.data import load_subject
-
-        subj = load_subject(read_config(run)["data"], check_images=False)
-        splits = [s for s in subj.splits if s != "train"]
+        splits = [s for s in loaded[2].splits if s != "train"]
     out = {}
     for s in splits:
-        r = evaluate_run(run, s, backend=backend, stage=stage, lpips_weights=lpips_weights)
+        r = evaluate_run(run, s, backend=backend, stage=stage, lpips_weights=lpips_weights,
+                         loaded=loaded)
         out[s] = r
         if not quiet:
             extra = f", LPIPS {r['lpips']:.4f}" if "lpips" in r else ""
