@@ -46,11 +46,10 @@ def _perm(seed: int, epoch: int, n: int) -> torch.Tensor:
     return torch.randperm(n, generator=g)
 
 
-def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs: int,
+def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
         batch_size: int, seed: int, ckpt_every: int, optims: list[Optim], step: StepFn,
         ckpt: Path, history_file: Path, log: Log, resume: bool, progress: bool,
-        stop_after: int | None, extra_state: dict | None = None,
-        lr_warmup: int = 0) -> dict:
+        stop_after: int | None, lr_warmup: int = 0) -> dict:
     """Run (or resume) one stage. Returns a summary dict; raises :class:`TrainingError` on
     a non-finite loss, naming the iteration and the last good checkpoint.
 
@@ -85,7 +84,7 @@ def fit(*, stage: int, run: Path, model: torch.nn.Module, n_frames: int, epochs:
             "schedulers": {o.name: o.scheduler.state_dict() for o in optims if o.scheduler},
             "rng": torch.get_rng_state(), "body": model.body.name,
             "num_gaussians": model.num_gaussians,
-            "model_config": model_config_dict(model.config), **(extra_state or {})})
+            "model_config": model_config_dict(model.config)})
         io.write_json(history_file, {"stage": stage, "iterations_per_epoch": iters_per_epoch,
                                      "iterations": history})
         last_good = ckpt

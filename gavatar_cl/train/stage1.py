@@ -178,7 +178,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
         return pred, gt, terms, ren.timings
 
-    return fit(stage=1, run=out, model=model, n_frames=n, epochs=e,
+    return fit(stage=1, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,
                ckpt_every=train_cfg.ckpt_every, optims=optims, step=step,
                ckpt=checkpoint_path(out, 1), history_file=history_path(out, 1), log=log,

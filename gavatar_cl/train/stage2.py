@@ -176,7 +176,7 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
         terms["pose_feature"] = (cfg2.w_pose_feature, (d.pose_features ** 2).mean())
         return pred, gt, terms, ren.timings
 
-    return fit(stage=2, run=out, model=model, n_frames=n, epochs=e,
+    return fit(stage=2, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=cfg2.seed, ckpt_every=cfg2.ckpt_every,
                optims=optims, step=step, ckpt=ck2, history_file=history_path(out, 2),
                log=log, resume=resume, progress=progress, stop_after=stop_after,
