@@ -274,3 +274,25 @@ def test_demo_quick(tmp_path):
     mtime = (run / "stage2.pt").stat().st_mtime_ns
     run_demo(tmp_path, quick=True)
     assert (run / "stage2.pt").stat().st_mtime_ns == mtime
+
+
+def test_checkpoint_of_another_body_refused(trained, tmp_path):
+    """A run folder whose checkpoint was made for another body model is refused by name."""
+    (tmp_path / "config.json").write_text((trained[0] / "config.json").read_text())
+    ck = torch.load(trained[0] / "stage1.pt", weights_only=False)
+    ck["body"] = "smpl"
+    torch.save(ck, tmp_path / "stage1.pt")
+    with pytest.raises(TrainingError, match="made for body 'smpl'"):
+        load_run(tmp_path)
+
+
+def test_cli_train_refuses_invalid_data_folder(subject, tmp_path, capsys):
+    """A data folder that fails validation: exit 1 with the loader's list of problems."""
+    from gavatar_cl.cli import main
+
+    bad = tmp_path / "bad"
+    shutil.copytree(subject, bad)
+    (bad / "train" / "cam_parms.npz").unlink()
+    assert main(["train", "--data", str(bad), "--out", str(tmp_path / "run"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "gavatar train:" in err and "cam_parms.npz" in err
