@@ -32,7 +32,7 @@ class Binning:
 
 def count_intersections(tiles: torch.Tensor, limit: int) -> int:
     """Total tile intersections, refused with a clear error beyond ``limit``."""
-    m = int(tiles.detach().numpy().sum(dtype=np.int64))  # numpy: see validate.py
+    m = int(tiles.detach().numpy().sum(dtype=np.int64))  # numpy: see checks.py
     if m > limit:
         raise RuntimeError(
             f"the scene makes {m} tile intersections, more than max_intersections={limit} "

@@ -11,8 +11,9 @@ from __future__ import annotations
 import torch
 
 from gavatar_cl import backend as _backend
-from gavatar_cl import validate as V
-from gavatar_cl.settings import RasterSettings, check_settings
+from gavatar_cl import checks as V
+from gavatar_cl.checks import check_settings
+from gavatar_cl.settings import RasterSettings
 
 
 def _stages(name: str):
@@ -47,7 +48,7 @@ class _ScreenGrad(torch.autograd.Function):
 
 class _OneMinus(torch.autograd.Function):
     """1 - x for CPU tensors, computed by numpy: torch's threaded elementwise ops stall
-    when the cores are oversubscribed (see validate.py)."""
+    when the cores are oversubscribed (see checks.py)."""
 
     @staticmethod
     def forward(ctx, x):

@@ -17,7 +17,8 @@ from typing import NamedTuple
 
 import torch
 
-from gavatar_cl.reference.lbs import check_rotation_blocks, matrix_to_quat
+from gavatar_cl.checks import check_rotation_blocks
+from gavatar_cl.quaternions import matrix_to_quat
 
 # Below this angle (radians) sin(x)/x and (1-cos x)/x^2 use their Taylor series, where the
 # closed forms lose all precision in float32.

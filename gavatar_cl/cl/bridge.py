@@ -122,7 +122,7 @@ def f32(x) -> np.float32:
 
 def host_zeros(*shape, dtype=torch.float32) -> torch.Tensor:
     """A zero CPU tensor filled by numpy: torch.zeros fills with its thread pool, which
-    stalls when the cores are oversubscribed (see validate.py)."""
+    stalls when the cores are oversubscribed (see checks.py)."""
     if len(shape) == 1 and not isinstance(shape[0], int):
         shape = tuple(shape[0])
     t = torch.empty(shape, dtype=dtype)  # torch's allocations are 64-byte aligned

@@ -102,7 +102,7 @@ class _Blend(torch.autograd.Function):
             g_image = host_zeros(3, s.image_height, s.image_width)
         if g_T is None:
             g_T = host_zeros(s.image_height, s.image_width)
-        # numpy: cheaper than torch's threaded reduction on a busy CPU (see validate.py)
+        # numpy: cheaper than torch's threaded reduction on a busy CPU (see checks.py)
         g_bg = torch.from_numpy(np.einsum("chw,hw->c", g_image.numpy(), final_T.numpy())) \
             if need[4] else None
         geom, opac, col = need[0] or need[1], need[2] and fixed is None, need[3]

@@ -1,7 +1,7 @@
 """Linear blend skinning on the OpenCL kernels of ``kernels/lbs.cl``, as a torch autograd op.
 
-:func:`lbs` is the public entry point: it validates the inputs (shared with the reference,
-``gavatar_cl.reference.lbs``) and dispatches on the backend. The OpenCL path computes in
+:func:`lbs` is the public entry point: it validates the inputs (with the reference's
+checks, ``gavatar_cl.checks``) and dispatches on the backend. The OpenCL path computes in
 float32 (float64 inputs are rounded to float32 and the results cast back) and only the
 gradients whose inputs require grad. The gradient to the joint transforms is reduced
 without atomics (see ``lbs_backward_joints`` in the kernel), so it is bitwise identical
@@ -14,8 +14,10 @@ import pyopencl as cl
 import torch
 
 from gavatar_cl import backend as _backend
+from gavatar_cl.checks import validate_lbs_inputs
 from gavatar_cl.cl.bridge import Transfer, i32, round_up
 from gavatar_cl.cl.device import Runtime, get_runtime
+from gavatar_cl.quaternions import matrix_to_quat
 from gavatar_cl.reference import lbs as _ref
 
 STAGE = "lbs"
@@ -161,7 +163,7 @@ def _lbs_opencl(points, weights_idx, weights, transforms, rotations):
     if rotations is None:
         posed = _LBSFunction.apply(p, idx, w, t12, None, None)
         return posed.to(dtype)
-    jq = _ref.matrix_to_quat(t[..., :3]).contiguous()
+    jq = matrix_to_quat(t[..., :3]).contiguous()
     posed, rout = _LBSFunction.apply(p, idx, w, t12, rotations.to(f32).contiguous(), jq)
     return posed.to(dtype), rout.to(dtype)
 
@@ -199,7 +201,7 @@ def lbs(
     name = _backend.resolve(backend)
     if name == "torch":
         return _ref.lbs(points, weights_idx, weights, transforms, rotations)
-    _ref.validate_lbs_inputs(points, weights_idx, weights, transforms, rotations)
+    validate_lbs_inputs(points, weights_idx, weights, transforms, rotations)
     if points.device.type != "cpu":
         raise ValueError(f"lbs: the OpenCL backend takes CPU tensors; `points` is on "
                          f"{points.device} (use backend='torch' for other devices)")

@@ -14,10 +14,10 @@ import numpy as np
 import pyopencl as cl
 import torch
 
+from gavatar_cl.checks import check_sort_args
 from gavatar_cl.cl.bridge import Transfer
 from gavatar_cl.cl.device import Runtime, get_runtime
 from gavatar_cl.ops.scan import exclusive_scan
-from gavatar_cl.reference.sort import check_sort_args
 
 STAGE = "sort"
 
