@@ -50,8 +50,9 @@ BACKENDS = ("opencl", "torch")
 
 
 def _stages(backend):
-    from gavatar_cl.rendering import _stages as stages
-    return stages(backend)
+    from gavatar_cl.backend import stages
+    st = stages(backend)
+    return st.project, st.bin_gaussians, st.blend
 
 
 def _inputs(scene, dtype, requires_grad):

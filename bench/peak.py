@@ -207,9 +207,10 @@ class _KernelNames:
 
 
 def _render(scene, settings):
-    from gavatar_cl.rendering import _stages
+    from gavatar_cl.backend import stages
 
-    project, bin_gaussians, blend = _stages("opencl")
+    st = stages("opencl")
+    project, bin_gaussians, blend = st.project, st.bin_gaussians, st.blend
     sc = {k: (v.clone().requires_grad_() if isinstance(v, torch.Tensor) else v)
           for k, v in scene.items()}
     m2d, con, depth, radii, tiles, rgb = project(

@@ -28,8 +28,8 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_json  # noqa: E402
 
+from gavatar_cl.backend import stages  # noqa: E402
 from gavatar_cl.cl.device import get_runtime  # noqa: E402
-from gavatar_cl.ops.lbs import lbs  # noqa: E402
 
 
 def make_problem(n: int, k: int, b: int, j: int, seed: int = 0, dtype=torch.float32):
@@ -60,7 +60,7 @@ def run_once(backend, problem, with_rot, grad_out, backward: bool):
     p = points.detach().requires_grad_(backward)
     tt = t.detach().requires_grad_(backward)
     r = rot.detach().requires_grad_(backward) if with_rot else None
-    out = lbs(p, idx, w, tt, r, backend=backend)
+    out = stages(backend).lbs(p, idx, w, tt, r)
     outs = out if isinstance(out, tuple) else (out,)
     if backward:
         loss = sum((o * g).sum() for o, g in zip(outs, grad_out, strict=True))

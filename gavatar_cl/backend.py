@@ -1,15 +1,62 @@
-"""Backend choice: ``opencl`` (the kernels) or ``torch`` (the pure-torch reference).
+"""Backend choice and the one registry of each backend's stages.
 
-Set per process with :func:`set_backend`, per call with the ``backend=`` argument of the
-public functions, or by the environment variable ``GAVATAR_BACKEND``.
+``opencl`` runs the kernels (``gavatar_cl.ops``), ``torch`` the pure-torch reference
+(``gavatar_cl.reference``). Choose per process with :func:`set_backend`, per call with the
+``backend=`` argument of the public functions, or by the environment variable
+``GAVATAR_BACKEND``; :func:`stages` gives the stage functions of the one in force. Every
+caller that picks a backend (the rasterizer, the sort, skinning, the benchmarks, the tests)
+goes through here, so ``ops`` and ``reference`` never know of each other.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from gavatar_cl.ops import bin as _ops_bin
+from gavatar_cl.ops import blend as _ops_blend
+from gavatar_cl.ops import lbs as _ops_lbs
+from gavatar_cl.ops import project as _ops_project
+from gavatar_cl.ops import sort as _ops_sort
+from gavatar_cl.reference import bin as _ref_bin
+from gavatar_cl.reference import blend as _ref_blend
+from gavatar_cl.reference import lbs as _ref_lbs
+from gavatar_cl.reference import project as _ref_project
+from gavatar_cl.reference import sort as _ref_sort
 
 BACKENDS = ("opencl", "torch")
 _current: str | None = None
+
+
+@dataclass(frozen=True)
+class Stages:
+    """One backend's stages; the same signatures on every backend.
+
+    ``project(means3d, scales, rotations, cov3d, shs, settings)`` ->
+    ``(means2d, conics, depths, radii, tiles, rgb)``;
+    ``bin_gaussians(means2d, radii, depths, tiles, settings)`` -> ``Binning``;
+    ``blend(means2d, conics, opacities, colors, bg, binning, settings)`` ->
+    ``(image, final_T, n_contrib)``; ``radix_sort(keys, values, key_bits=None)`` ->
+    ``(keys, values)``; ``lbs(points, weights_idx, weights, transforms, rotations=None)`` ->
+    ``posed`` or ``(posed, posed_rotations)``.
+    """
+
+    project: Callable
+    bin_gaussians: Callable
+    blend: Callable
+    radix_sort: Callable
+    lbs: Callable
+
+
+_STAGES = {
+    "opencl": Stages(project=_ops_project.project, bin_gaussians=_ops_bin.bin_gaussians,
+                     blend=_ops_blend.blend, radix_sort=_ops_sort.radix_sort,
+                     lbs=_ops_lbs.lbs),
+    "torch": Stages(project=_ref_project.project, bin_gaussians=_ref_bin.bin_gaussians,
+                    blend=_ref_blend.blend, radix_sort=_ref_sort.radix_sort,
+                    lbs=_ref_lbs.lbs),
+}
 
 
 def set_backend(name: str) -> None:
@@ -28,6 +75,11 @@ def get_backend() -> str:
 def resolve(backend: str | None) -> str:
     """``backend`` if given (validated), else the one in force."""
     return get_backend() if backend is None else _check(backend, "backend")
+
+
+def stages(backend: str | None = None) -> Stages:
+    """The stages of ``backend`` ("opencl" or "torch"; None: the one in force)."""
+    return _STAGES[resolve(backend)]
 
 
 def _check(name: str, what: str) -> str:

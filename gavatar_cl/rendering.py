@@ -12,20 +12,9 @@ import torch
 
 from gavatar_cl import backend as _backend
 from gavatar_cl import checks as V
+from gavatar_cl.camera import settings_from_K
 from gavatar_cl.checks import check_settings
 from gavatar_cl.settings import RasterSettings
-
-
-def _stages(name: str):
-    if name == "opencl":
-        from gavatar_cl.ops.bin import bin_gaussians
-        from gavatar_cl.ops.blend import blend
-        from gavatar_cl.ops.project import project
-    else:
-        from gavatar_cl.reference.bin import bin_gaussians
-        from gavatar_cl.reference.blend import blend
-        from gavatar_cl.reference.project import project
-    return project, bin_gaussians, blend
 
 
 class _ScreenGrad(torch.autograd.Function):
@@ -127,17 +116,18 @@ def rasterize_gaussians(means3D, means2D, opacities, shs, colors_precomp, scales
         if t is not None and t.dtype != dt:
             raise ValueError(f"{name} is {t.dtype} but means3D is {dt}; use one dtype")
 
-    project, bin_gaussians, blend = _stages(be)
-    means2d, conics, depths, radii, tiles, rgb = project(means3D, scales, rotations, cov3d,
-                                                         shs, settings)
+    stages = _backend.stages(be)
+    means2d, conics, depths, radii, tiles, rgb = stages.project(means3D, scales, rotations,
+                                                                cov3d, shs, settings)
     if shs is None:
         rgb = colors
     if means2D is not None:
         means2d = _ScreenGrad.apply(means2d, means2D, settings.image_width,
                                     settings.image_height)
-    binning = bin_gaussians(means2d.detach(), radii, depths, tiles, settings)
+    binning = stages.bin_gaussians(means2d.detach(), radii, depths, tiles, settings)
     bg = settings.bg.to(dt)
-    image, final_T, n_contrib = blend(means2d, conics, opacities, rgb, bg, binning, settings)
+    image, final_T, n_contrib = stages.blend(means2d, conics, opacities, rgb, bg, binning,
+                                             settings)
     extras = {"alpha": _one_minus(final_T), "n_contrib": n_contrib, "means2d": means2d,
               "depths": depths, "num_intersections": binning.num_intersections}
     return image, radii, extras
@@ -160,8 +150,6 @@ def rasterization(means: torch.Tensor, quats: torch.Tensor | None, scales: torch
     Returns ``(render_colors[C,H,W,3], render_alphas[C,H,W,1], meta)``; meta holds per-camera
     ``radii[C,N]``, ``means2d[C,N,2]`` (pixels), ``depths[C,N]``, ``num_intersections``.
     """
-    from gavatar_cl.camera import settings_from_K
-
     if viewmats.dim() != 3 or viewmats.shape[1:] != (4, 4):
         raise ValueError(f"viewmats must have shape [C, 4, 4], got {list(viewmats.shape)}")
     if Ks.dim() != 3 or Ks.shape[1:] != (3, 3) or Ks.shape[0] != viewmats.shape[0]:

@@ -29,8 +29,8 @@ import torch
 
 import gavatar_cl.ops.lbs as ops_lbs
 from gavatar_cl import backend as backend_mod
+from gavatar_cl import lbs
 from gavatar_cl.body.kinematics import axis_angle_to_matrix
-from gavatar_cl.ops.lbs import lbs
 from gavatar_cl.quaternions import matrix_to_quat, quat_mul
 from gavatar_cl.reference.lbs import lbs as ref_lbs
 

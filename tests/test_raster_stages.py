@@ -6,14 +6,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gavatar_cl.ops import bin as cl_bin
-from gavatar_cl.ops import blend as cl_blend
-from gavatar_cl.ops import project as cl_project
-from gavatar_cl.reference import bin as ref_bin
+from gavatar_cl.backend import stages
 from gavatar_cl.reference import blend as ref_blend
-from gavatar_cl.reference import project as ref_project
 from gavatar_cl.settings import RasterSettings
 from tests.helpers import U32, as_dtype, camera, random_scene, tol
+
+CL, REF = stages("opencl"), stages("torch")
 
 PROJ_CASES = {
     "aniso_rgb": dict(),
@@ -39,8 +37,8 @@ def test_project_matches_reference(case):
     scene32 = as_dtype(scene64, torch.float32)
     ins64 = [t.clone().requires_grad_() if t is not None else None for t in _proj_inputs(scene64)]
     ins32 = [t.clone().requires_grad_() if t is not None else None for t in _proj_inputs(scene32)]
-    out64 = ref_project.project(*ins64, settings)
-    out32 = cl_project.project(*ins32, settings)
+    out64 = REF.project(*ins64, settings)
+    out32 = CL.project(*ins32, settings)
     m64, c64, d64, r64, t64, rgb64 = out64
     m32, c32, d32, r32, t32, rgb32 = out32
     # Culling and radii are decisions on float values: a ceil() at an integer boundary may
@@ -83,7 +81,7 @@ def test_project_matches_reference(case):
 
 def _binned(settings: RasterSettings, scene, dtype=torch.float64):
     s = as_dtype(scene, dtype)
-    out = ref_project.project(s["means3D"], s["scales"], s["rotations"], s["cov3D_precomp"],
+    out = REF.project(s["means3D"], s["scales"], s["rotations"], s["cov3D_precomp"],
                               s["shs"], settings)
     return out
 
@@ -96,8 +94,8 @@ def test_bin_matches_reference(sort_mode):
     # identical depths on purpose: ties must keep Gaussian order in both implementations
     depth = depth.clone()
     depth[::7] = depth[3]
-    b_ref = ref_bin.bin_gaussians(m2d, radii, depth, tiles, settings)
-    b_cl = cl_bin.bin_gaussians(m2d, radii, depth, tiles, settings)
+    b_ref = REF.bin_gaussians(m2d, radii, depth, tiles, settings)
+    b_cl = CL.bin_gaussians(m2d, radii, depth, tiles, settings)
     assert b_cl.num_intersections == b_ref.num_intersections > 500
     for t in range(settings.num_tiles):
         s0, e0 = b_ref.ranges[t].tolist()
@@ -134,7 +132,7 @@ def test_blend_matches_reference(case, rows, monkeypatch):
     scene = random_scene(n=350, seed=11, scale=(-2.8, 0.4),
                          opacity=(0.3, 1.0) if "capped" not in case else (0.3, 0.9))
     m2d, con, depth, radii, tiles, _ = _binned(settings, scene)
-    binning = ref_bin.bin_gaussians(m2d.float(), radii, depth.float(), tiles, settings)
+    binning = REF.bin_gaussians(m2d.float(), radii, depth.float(), tiles, settings)
     colors = scene["colors_precomp"]
     opac = scene["opacities"].reshape(-1)
     bg = settings.bg.double()
@@ -142,15 +140,15 @@ def test_blend_matches_reference(case, rows, monkeypatch):
     w_img = torch.randn(3, 45, 53, generator=g, dtype=torch.float64)
     w_T = torch.randn(45, 53, generator=g, dtype=torch.float64)
 
-    def run(mod, dt):
+    def run(backend_stages, dt):
         ins = [t.detach().to(dt).clone().requires_grad_() for t in (m2d, con, opac, colors, bg)]
-        img, T, nc = mod.blend(*ins, binning, settings)
+        img, T, nc = backend_stages.blend(*ins, binning, settings)
         ((img * w_img.to(dt)).sum() + (T * w_T.to(dt)).sum()).backward()
         return img.detach().double(), T.detach().double(), nc, [
             i.grad.double() if i.grad is not None else None for i in ins]
 
-    img64, T64, nc64, g64 = run(ref_blend, torch.float64)
-    img32, T32, nc32, g32 = run(cl_blend, torch.float32)
+    img64, T64, nc64, g64 = run(REF, torch.float64)
+    img32, T32, nc32, g32 = run(CL, torch.float32)
     band, in_band = ref_blend.threshold_band(m2d, con, opac, colors, bg, binning, settings,
                                              rel=1e-4)
     assert float(band.float().mean()) < 0.02, "scene too close to the thresholds to test"

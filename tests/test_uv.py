@@ -9,11 +9,11 @@ import math
 import pytest
 import torch
 
+from gavatar_cl import lbs
 from gavatar_cl.body.kinematics import axis_angle_to_matrix
 from gavatar_cl.body.model import BodyModel
 from gavatar_cl.body.uv import posed_position_map, rasterize_uv, sample_uv, to_uv_map
 from gavatar_cl.body.weights import dense_to_sparse
-from gavatar_cl.ops.lbs import lbs
 
 
 def texel_uv(h, w):

@@ -23,12 +23,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gavatar_cl import backend as _backend
 from gavatar_cl.avatar.pose_encoder import PoseEncoder
 from gavatar_cl.body import kinematics
 from gavatar_cl.body.model import BodyModel
 from gavatar_cl.body.uv import sample_uv
 from gavatar_cl.camera import settings_from_K
-from gavatar_cl.ops.lbs import lbs
 from gavatar_cl.rendering import rasterize_gaussians
 
 
@@ -267,12 +267,12 @@ class AvatarModel(nn.Module):
         t1 = time.perf_counter()
         tf = self.joint_transforms(pose.float(), trans.float())
         pts = self.canonical_points + dec.offsets  # [B', M, 3]
+        lbs = _backend.stages(backend).lbs
         means, rots = [], []
         for i in range(pts.shape[0]):  # stage 2: each frame its own canonical points
             sel = tf if pts.shape[0] == 1 else tf[i:i + 1]
             out = lbs(pts[i], self.weights_idx, self.skin_weights, sel,
-                      rotations=None if dec.rotations is None else dec.rotations[i],
-                      backend=backend)
+                      rotations=None if dec.rotations is None else dec.rotations[i])
             if dec.rotations is None:
                 means.append(out)
             else:

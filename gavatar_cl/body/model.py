@@ -3,7 +3,8 @@
 A :class:`BodyModel` holds a template mesh (with its UV layout), sparse skinning weights, a
 joint tree with rest joints, optional shape and pose blend shapes and a named canonical
 pose. :meth:`BodyModel.pose` shapes and poses it: blend shapes, forward kinematics
-(:mod:`gavatar_cl.body.kinematics`) and linear blend skinning (:func:`gavatar_cl.ops.lbs.lbs`).
+(:mod:`gavatar_cl.body.kinematics`) and linear blend skinning (the backend's ``lbs`` stage,
+:func:`gavatar_cl.backend.stages`).
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ from typing import NamedTuple
 
 import torch
 
+from gavatar_cl import backend as _backend
 from gavatar_cl.body import kinematics
-from gavatar_cl.ops.lbs import lbs
 
 _UP = {"x": 0, "y": 1, "z": 2}
 
@@ -262,11 +263,12 @@ class BodyModel:
     def _skin(self, verts: torch.Tensor, transforms: torch.Tensor,
               backend: str | None) -> torch.Tensor:
         b = verts.shape[0]
+        lbs = _backend.stages(backend).lbs
         if b == 1 or (verts[:1] == verts).all():
             # One canonical body for every frame: skin it once for the whole batch.
-            return lbs(verts[0], self.weights_idx, self.weights, transforms, backend=backend)
-        return torch.cat([lbs(verts[i], self.weights_idx, self.weights, transforms[i:i + 1],
-                              backend=backend) for i in range(b)], 0)
+            return lbs(verts[0], self.weights_idx, self.weights, transforms)
+        return torch.cat([lbs(verts[i], self.weights_idx, self.weights, transforms[i:i + 1])
+                          for i in range(b)], 0)
 
     def canonical_transforms(self, betas: torch.Tensor | None = None) -> torch.Tensor:
         """[1, J, 4, 4] skinning transforms of :attr:`canonical_pose` (for the shaped body)."""

@@ -14,7 +14,7 @@ def dense_to_sparse(
     """The ``k`` largest weights of each row of ``weights`` [V, J] and their joint indices.
 
     Returns ``(idx [V, k] int64, w [V, k])``, sorted by decreasing weight (the dominant joint
-    first, as :func:`gavatar_cl.ops.lbs.lbs` wants it). With ``renormalize`` the kept weights
+    first, as :func:`gavatar_cl.lbs` wants it). With ``renormalize`` the kept weights
     are rescaled to sum to 1, which is exact when a row has at most ``k`` non-zeros (SMPL has
     at most 4, Anny 9). Rows with fewer than ``k`` non-zeros are padded with zero weights on
     valid joint indices, so the result is always in range.

@@ -1,7 +1,7 @@
 """Linear blend skinning on the OpenCL kernels of ``kernels/lbs.cl``, as a torch autograd op.
 
-:func:`lbs` is the public entry point: it validates the inputs (with the reference's
-checks, ``gavatar_cl.checks``) and dispatches on the backend. The OpenCL path computes in
+:func:`lbs` checks its inputs as the reference ``gavatar_cl.reference.lbs.lbs`` does (both
+with ``gavatar_cl.checks``); the backend choice is ``gavatar_cl.backend``'s. It computes in
 float32 (float64 inputs are rounded to float32 and the results cast back) and only the
 gradients whose inputs require grad. The gradient to the joint transforms is reduced
 without atomics (see ``lbs_backward_joints`` in the kernel), so it is bitwise identical
@@ -13,12 +13,10 @@ from __future__ import annotations
 import pyopencl as cl
 import torch
 
-from gavatar_cl import backend as _backend
 from gavatar_cl.checks import validate_lbs_inputs
 from gavatar_cl.cl.bridge import Transfer, i32, round_up
 from gavatar_cl.cl.device import Runtime, get_runtime
 from gavatar_cl.quaternions import matrix_to_quat
-from gavatar_cl.reference import lbs as _ref
 
 STAGE = "lbs"
 #: Bytes of the per-sub-chunk partial joint gradients the backward pass may use.
@@ -174,9 +172,11 @@ def lbs(
     weights: torch.Tensor,
     transforms: torch.Tensor,
     rotations: torch.Tensor | None = None,
-    backend: str | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    """Linear blend skinning of ``points`` by a batch of joint ``transforms``.
+    """Linear blend skinning of ``points`` by a batch of joint ``transforms`` on the device.
+
+    Callers that pick a backend use ``gavatar_cl.lbs(..., backend=)`` or
+    ``gavatar_cl.backend.stages(name).lbs``; this is the ``opencl`` one.
 
     Args:
         points: [N, 3] canonical positions.
@@ -187,7 +187,6 @@ def lbs(
         transforms: [B, J, 4, 4] (or [B, J, 3, 4]) affine joint transforms, rest -> posed.
         rotations: optional [N, 4] quaternions (w, x, y, z) of anisotropic Gaussians. The
             transforms' 3x3 blocks must then be rotations.
-        backend: "opencl" or "torch"; None uses :func:`gavatar_cl.backend.get_backend`.
 
     Returns:
         posed [B, N, 3], or (posed, posed_rotations [B, N, 4]) when ``rotations`` is given.
@@ -196,11 +195,8 @@ def lbs(
     Raises:
         ValueError: naming the argument, for bad shapes, dtypes, devices, NaN/Inf, indices
             out of range, weights not summing to 1, non-affine transforms, or non-rigid
-            transforms with ``rotations``.
+            transforms with ``rotations``, or tensors not on the CPU.
     """
-    name = _backend.resolve(backend)
-    if name == "torch":
-        return _ref.lbs(points, weights_idx, weights, transforms, rotations)
     validate_lbs_inputs(points, weights_idx, weights, transforms, rotations)
     if points.device.type != "cpu":
         raise ValueError(f"lbs: the OpenCL backend takes CPU tensors; `points` is on "

@@ -9,7 +9,8 @@ from gavatar_cl.reference.project import tile_rect
 from gavatar_cl.settings import RasterSettings
 
 
-def bin_gaussians(means2d, radii, depths, tiles, settings: RasterSettings) -> Binning:
+def bin_gaussians(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tensor,
+                  tiles: torch.Tensor, settings: RasterSettings) -> Binning:
     """See gavatar_cl.ops.bin.bin_gaussians."""
     dev = means2d.device
     n = means2d.shape[0]

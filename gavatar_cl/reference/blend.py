@@ -17,7 +17,8 @@ ALPHA_MIN, ALPHA_MAX, T_MIN = 1.0 / 255.0, 0.99, 1e-4
 _BATCH_ELEMS = 1 << 22  # pixels x splats per batch of tiles: bounds the memory of a batch
 
 
-def blend(means2d, conics, opacities, colors, bg, binning: Binning, settings: RasterSettings):
+def blend(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor | None,
+          colors: torch.Tensor, bg: torch.Tensor, binning: Binning, settings: RasterSettings):
     """See gavatar_cl.ops.blend.blend."""
     return _blend(means2d, conics, opacities, colors, bg, binning, settings, None)
 

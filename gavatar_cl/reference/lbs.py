@@ -38,16 +38,14 @@ def lbs(
     weights: torch.Tensor,
     transforms: torch.Tensor,
     rotations: torch.Tensor | None = None,
-    backend: str | None = None,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Skin ``points`` [N, 3] by ``transforms`` [B, J, 4, 4] with sparse weights.
 
     ``weights_idx`` [N, K] (int) and ``weights`` [N, K] give each point's K joints and their
     weights (rows sum to 1). With ``rotations`` [N, 4] (quaternions w, x, y, z) returns
-    ``(posed [B, N, 3], posed_rotations [B, N, 4])``, else ``posed``. ``backend`` is accepted
-    for signature parity with :func:`gavatar_cl.ops.lbs.lbs` and ignored.
+    ``(posed [B, N, 3], posed_rotations [B, N, 4])``, else ``posed``. The signature of
+    :func:`gavatar_cl.ops.lbs.lbs`.
     """
-    del backend
     validate_lbs_inputs(points, weights_idx, weights, transforms, rotations)
     idx = weights_idx.long()
     t = transforms[..., :3, :]  # [B, J, 3, 4]

@@ -63,7 +63,8 @@ def sh_to_rgb(shs: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tenso
     return torch.clamp_min(res + 0.5, 0.0)
 
 
-def project(means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
+def project(means3d: torch.Tensor, scales: torch.Tensor | None, rotations: torch.Tensor | None,
+            cov3d: torch.Tensor | None, shs: torch.Tensor | None, settings: RasterSettings):
     """See gavatar_cl.ops.project.project: same inputs, outputs and rules.
 
     Two passes: the first (no gradients) decides which Gaussians survive; the second runs on
