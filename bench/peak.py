@@ -39,6 +39,8 @@ import pyopencl as cl  # noqa: E402
 import torch  # noqa: E402
 from scenes import avatar_scene  # noqa: E402
 
+from gavatar_cl.constants import SPLAT_RECORD  # noqa: E402
+
 MB = 1 << 20
 
 
@@ -138,7 +140,7 @@ F_PROJECT_ANISO = 60  # quaternion -> R, R S S^T R^T
 F_PROJECT_SH3 = 140   # direction, 16 basis functions, 48 coefficient FMAs, clamp
 F_PAIR_FWD = 30       # d, power (conic quadratic), exp, alpha, T * alpha, 3 colour FMAs, T
 F_PAIR_BWD = 70       # the forward's pair recomputed + dL/d{colour, alpha, conic, mean2d}
-REC_B = 64            # bytes of a packed splat record (REC = 16 floats, common.h)
+REC_B = 4 * SPLAT_RECORD.width  # bytes of a packed splat record (64: one cache line)
 
 MODELS = {
     "project": ("project_fwd", "flops = N * (160 [+60 anisotropic] [+140 SH-3]); bytes = "

@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-TILE = 16  # kernels/common.h TILE
+from gavatar_cl.constants import TILE
+
 SORT_MODES = ("depth_first", "key64")
 
 

@@ -10,9 +10,11 @@
  *   bitwise-identical gradients.
  *   in : srecs[m,REC], ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
  *        dL/dimage[3,H,W], dL/dfinal_T[H,W], slots[m]
- *   out: grads[m, 9] per intersection slot: dmean2d(2) dconic(3) dopacity dcolor(3)
- *        (zero-filled by the host; slots of splats no pixel used stay zero).
- * reduce_slots  one work-item per Gaussian: sums its contiguous slots in order into out[n,9].
+ *   out: grads[m, NG] per intersection slot: dmean2d(2) dconic(3) dopacity dcolor(3), at
+ *        the offsets GSLOT_* (constants.py: GRAD_SLOTS; zero-filled by the host; slots of
+ *        splats no pixel used stay zero).
+ * reduce_slots  one work-item per Gaussian: sums its contiguous slots in order into
+ *   out[n,NG].
  *
  * Variants: ROWS, EXACT_ALPHA_GRAD (1: no gradient through the 0.99 cap, like
  * gsplat; 0: graphdeco's, the cap is ignored in the backward), GRAD_GEOM (means2d, conics),
@@ -28,18 +30,20 @@
 #endif
 #define NPIX (ROWS * TILE)
 #define NITEMS (TILE / ROWS)
-#define NG 9
 
 inline void store_grad(__global float *dst, const float *s)
 {
 #if GRAD_GEOM
-    for (int q = 0; q < 5; ++q) dst[q] = s[q];
+    dst[GSLOT_MEAN2D_X] = s[GSLOT_MEAN2D_X]; dst[GSLOT_MEAN2D_Y] = s[GSLOT_MEAN2D_Y];
+    dst[GSLOT_CONIC_A] = s[GSLOT_CONIC_A]; dst[GSLOT_CONIC_B] = s[GSLOT_CONIC_B];
+    dst[GSLOT_CONIC_C] = s[GSLOT_CONIC_C];
 #endif
 #if GRAD_OPACITY
-    dst[5] = s[5];
+    dst[GSLOT_OPACITY] = s[GSLOT_OPACITY];
 #endif
 #if GRAD_COLOR
-    dst[6] = s[6]; dst[7] = s[7]; dst[8] = s[8];
+    dst[GSLOT_COLOR_R] = s[GSLOT_COLOR_R]; dst[GSLOT_COLOR_G] = s[GSLOT_COLOR_G];
+    dst[GSLOT_COLOR_B] = s[GSLOT_COLOR_B];
 #endif
 }
 
@@ -112,7 +116,7 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
                 uint cols = splat_cols(rec, x0, ncols);
                 float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
                 float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
-                float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+                float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
                 for (int r = r0; r <= r1; ++r) {
                     if (!(cols & live[r])) continue;
                     float dy = my - (float)(py0 + r);
@@ -128,9 +132,9 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
                         if (alpha == 0.0f) continue;
                         T[p] = T[p] / (1.f - alpha);
                         float wgt = alpha * T[p];
-                        gsum[6] += wgt * dr[p];
-                        gsum[7] += wgt * dg[p];
-                        gsum[8] += wgt * db[p];
+                        gsum[GSLOT_COLOR_R] += wgt * dr[p];
+                        gsum[GSLOT_COLOR_G] += wgt * dg[p];
+                        gsum[GSLOT_COLOR_B] += wgt * db[p];
                         acc_r[p] = last_a[p] * last_r[p] + (1.f - last_a[p]) * acc_r[p];
                         acc_g[p] = last_a[p] * last_g[p] + (1.f - last_a[p]) * acc_g[p];
                         acc_b[p] = last_a[p] * last_b[p] + (1.f - last_a[p]) * acc_b[p];
@@ -143,14 +147,14 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
 #if EXACT_ALPHA_GRAD
                         if (o * G > ALPHA_MAX) continue;   /* capped: alpha does not move */
 #endif
-                        gsum[5] += G * dL_da;
+                        gsum[GSLOT_OPACITY] += G * dL_da;
                         float dL_dG = o * dL_da;
                         float gdx = G * dx, gdy = G * dy;
-                        gsum[0] += dL_dG * (-gdx * con.x - gdy * con.y);
-                        gsum[1] += dL_dG * (-gdy * con.z - gdx * con.y);
-                        gsum[2] += -0.5f * gdx * dx * dL_dG;
-                        gsum[3] += -gdx * dy * dL_dG;
-                        gsum[4] += -0.5f * gdy * dy * dL_dG;
+                        gsum[GSLOT_MEAN2D_X] += dL_dG * (-gdx * con.x - gdy * con.y);
+                        gsum[GSLOT_MEAN2D_Y] += dL_dG * (-gdy * con.z - gdx * con.y);
+                        gsum[GSLOT_CONIC_A] += -0.5f * gdx * dx * dL_dG;
+                        gsum[GSLOT_CONIC_B] += -gdx * dy * dL_dG;
+                        gsum[GSLOT_CONIC_C] += -0.5f * gdy * dy * dL_dG;
                     }
                 }
             }
@@ -241,7 +245,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         int16 cols = splat_cols16(rec, x0);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
-        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 kv = (int16)(k);
         float16 g0 = 0.f, g1 = 0.f, g2 = 0.f, g3 = 0.f, g4 = 0.f, g5 = 0.f, g6 = 0.f,
                 g7 = 0.f, g8 = 0.f;
@@ -285,8 +289,12 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             g4 += -0.5f * gdy * dy * dL_dG;
         }
         if (touched) {
-            float s[NG] = {hsum16(g0), hsum16(g1), hsum16(g2), hsum16(g3), hsum16(g4),
-                           hsum16(g5), hsum16(g6), hsum16(g7), hsum16(g8)};
+            float s[NG];
+            s[GSLOT_MEAN2D_X] = hsum16(g0); s[GSLOT_MEAN2D_Y] = hsum16(g1);
+            s[GSLOT_CONIC_A] = hsum16(g2); s[GSLOT_CONIC_B] = hsum16(g3);
+            s[GSLOT_CONIC_C] = hsum16(g4); s[GSLOT_OPACITY] = hsum16(g5);
+            s[GSLOT_COLOR_R] = hsum16(g6); s[GSLOT_COLOR_G] = hsum16(g7);
+            s[GSLOT_COLOR_B] = hsum16(g8);
             store_grad(grads + (size_t)slots[start + k] * NG, s);
         }
     }

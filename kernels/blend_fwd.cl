@@ -43,7 +43,7 @@ __kernel void pack_splats(const int n, __global const float *means2d,
     float3 con = LD3(g, conics), col = LD3(g, colors);
     rec[R_MX] = m.x; rec[R_MY] = m.y;
     rec[R_A] = con.x; rec[R_B] = con.y; rec[R_C] = con.z; rec[R_O] = o;
-    rec[R_COL] = col.x; rec[R_COL + 1] = col.y; rec[R_COL + 2] = col.z;
+    rec[R_COL_R] = col.x; rec[R_COL_G] = col.y; rec[R_COL_B] = col.z;
     splat_reach(con, o, m.x, m.y, rec);
     for (int q = 0; q < REC; ++q) recs[(size_t)g * REC + q] = rec[q];
 }
@@ -86,7 +86,7 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
         uint cols = splat_cols(rec, x0, ncols);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
-        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         for (int r = r0; r <= r1; ++r) {
             if (!(cols & live[r])) continue;      /* cheap reject before the exact span */
             float dy = my - (float)(py0 + r);
@@ -156,7 +156,7 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
         int16 cols = splat_cols16(rec, x0);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
-        float3 col = (float3)(rec[R_COL], rec[R_COL + 1], rec[R_COL + 2]);
+        float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 pos = (int16)(j - start + 1);
         for (int r = r0; r <= r1; ++r) {
             int16 cand = cols & live[r];

@@ -1,33 +1,18 @@
-/* common.h -- constants and math shared by every stage (graphdeco's config.h + auxiliary.h).
+/* common.h -- math shared by every stage (graphdeco's auxiliary.h).
  *
- * Every magic number of the rasterizer lives here, with the reason it has that value. The
- * Python side reads the same numbers from gavatar_cl/constants.py; keep the two in step.
+ * The rasterizer's constants (TILE, NEAR_Z, W_EPS, FRUSTUM_CLAMP, LOWPASS, SIGMA_EXTENT,
+ * MIN_LAMBDA, RADIUS_MAX, ALPHA_MIN, ALPHA_MAX, T_MIN, the SH constants SH_C0, SH_C1,
+ * SH_C2_0..4, SH_C3_0..6) and the record layouts the kernels write (the splat record: REC
+ * floats, slots R_*; the blend gradient: NG floats, slots GSLOT_*) are defined once, with
+ * their reasons, in gavatar_cl/constants.py, which passes them to every build as -D options
+ * (gavatar_cl/cl/program.py). Nothing here restates a number of theirs.
  */
 #ifndef GAVATAR_COMMON_H
 #define GAVATAR_COMMON_H
 
-/* Tiles are 16x16 pixels, as in graphdeco: the tile grid and the key layout depend on it. */
-#define TILE 16
-/* Gaussians with view-space z at or below this are culled (graphdeco's near plane). */
-#define NEAR_Z 0.2f
-/* Added to w before the perspective divide, so w == 0 cannot divide by zero. */
-#define W_EPS 1e-7f
-/* x/z and y/z are clamped to +-1.3 tan(fov) before the EWA Jacobian (graphdeco's guard
- * against huge covariances of Gaussians far outside the frustum). */
-#define FRUSTUM_CLAMP 1.3f
-/* Low-pass filter added to the 2D covariance diagonal: every splat covers ~1 pixel. */
-#define LOWPASS 0.3f
-/* Radius = ceil(3 sigma of the larger eigenvalue), eigenvalue at least 0.1. */
-#define SIGMA_EXTENT 3.0f
-#define MIN_LAMBDA 0.1f
-/* Alphas below 1/255 are skipped; alphas are capped at 0.99 so 1 - alpha >= 0.01. */
-#define ALPHA_MIN (1.0f / 255.0f)
-#define ALPHA_MAX 0.99f
-/* A pixel stops when its transmittance would fall below this (without blending). */
-#define T_MIN 1e-4f
-/* SH constants of degrees 0..3 (real spherical harmonics, graphdeco's ordering). */
-#define SH_C0 0.28209479177387814f
-#define SH_C1 0.4886025119029199f
+#if !defined(TILE) || !defined(REC) || !defined(NG)
+#error "build through gavatar_cl.cl.program: the constants come from gavatar_cl/constants.py"
+#endif
 
 /* The forward and backward blends must make the same skip/stop decisions bit for bit, so
  * no kernel may fuse a*b+c differently from another: contraction is off everywhere. */
@@ -131,23 +116,9 @@ inline void tile_block(int tile, int row0, int rows, int grid_x, int W, int H, i
     *nrows = imax(0, imin(rows, H - *py0));
 }
 
-/* A splat as the blend reads it: one 16-float record per Gaussian (blend_fwd.cl:
- * pack_splats), so a tile's walk touches one cache line per splat. */
-#define REC 16
-#define R_MX 0
-#define R_MY 1
-#define R_A 2      /* conic a, b, c */
-#define R_B 3
-#define R_C 4
-#define R_O 5      /* opacity */
-#define R_COL 6    /* r, g, b */
-#define R_T 9      /* bound t on q = a dx^2 + 2 b dx dy + c dy^2; < 0: reaches no pixel */
-#define R_YLO 10   /* first and last pixel row the splat can reach */
-#define R_YHI 11
-#define R_INVA 12  /* 1 / a, or 0 for a conic that is not positive definite */
-#define R_DET 13   /* a c - b^2 */
-#define R_XLO 14   /* first and last pixel column the splat can reach */
-#define R_XHI 15
+/* A splat as the blend reads it: one REC-float record per Gaussian (blend_fwd.cl:
+ * pack_splats; slots R_* from constants.py's SPLAT_RECORD), so a tile's walk touches one
+ * cache line per splat. */
 
 /* The reach of a splat: inside q <= t, opacity * exp(-q/2) may reach ALPHA_MIN. These are
  * pure filters -- the exact per-pixel tests decide -- so t is widened by 1% + 0.01 and rows

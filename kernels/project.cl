@@ -28,19 +28,6 @@
 #define SH_STRIDE 1
 #endif
 
-#define C2_0 1.0925484305920792f
-#define C2_1 -1.0925484305920792f
-#define C2_2 0.31539156525252005f
-#define C2_3 -1.0925484305920792f
-#define C2_4 0.5462742152960396f
-#define C3_0 -0.5900435899266435f
-#define C3_1 2.890611442640554f
-#define C3_2 -0.4570457994644658f
-#define C3_3 0.3731763325901154f
-#define C3_4 -0.4570457994644658f
-#define C3_5 1.445305721320277f
-#define C3_6 -0.5900435899266435f
-
 typedef struct { float m[6]; } sym3;   /* xx xy xz yy yz zz */
 
 INLINE float s3(const sym3 *s, int i, int j)
@@ -146,16 +133,16 @@ INLINE float3 sh_color(int i, float3 p, float3 cam, __global const float *shs, i
 #endif
 #if SH_DEGREE > 1
     float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
-    res += C2_0 * xy * LD3(4, sh) + C2_1 * yz * LD3(5, sh)
-         + C2_2 * (2.f * zz - xx - yy) * LD3(6, sh) + C2_3 * xz * LD3(7, sh)
-         + C2_4 * (xx - yy) * LD3(8, sh);
+    res += SH_C2_0 * xy * LD3(4, sh) + SH_C2_1 * yz * LD3(5, sh)
+         + SH_C2_2 * (2.f * zz - xx - yy) * LD3(6, sh) + SH_C2_3 * xz * LD3(7, sh)
+         + SH_C2_4 * (xx - yy) * LD3(8, sh);
 #endif
 #if SH_DEGREE > 2
-    res += C3_0 * y * (3.f * xx - yy) * LD3(9, sh) + C3_1 * xy * z * LD3(10, sh)
-         + C3_2 * y * (4.f * zz - xx - yy) * LD3(11, sh)
-         + C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * LD3(12, sh)
-         + C3_4 * x * (4.f * zz - xx - yy) * LD3(13, sh) + C3_5 * z * (xx - yy) * LD3(14, sh)
-         + C3_6 * x * (xx - 3.f * yy) * LD3(15, sh);
+    res += SH_C3_0 * y * (3.f * xx - yy) * LD3(9, sh) + SH_C3_1 * xy * z * LD3(10, sh)
+         + SH_C3_2 * y * (4.f * zz - xx - yy) * LD3(11, sh)
+         + SH_C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * LD3(12, sh)
+         + SH_C3_4 * x * (4.f * zz - xx - yy) * LD3(13, sh) + SH_C3_5 * z * (xx - yy) * LD3(14, sh)
+         + SH_C3_6 * x * (xx - 3.f * yy) * LD3(15, sh);
 #endif
     res += 0.5f;
     *clamp_mask = (res.x < 0.f ? 1 : 0) | (res.y < 0.f ? 2 : 0) | (res.z < 0.f ? 4 : 0);
@@ -209,7 +196,7 @@ __kernel void project_fwd(
     float radius = F_CEIL(SIGMA_EXTENT * F_SQRT(fmax2(mid + disc, mid - disc)));
     if (!finite(radius) || !finite(pix.x) || !finite(pix.y) || !finite(con.x)
         || !finite(con.y) || !finite(con.z)) return;
-    radius = fmin2(radius, 1073741824.0f);        /* int range; the rect is clamped anyway */
+    radius = fmin2(radius, RADIUS_MAX);          /* int range; the rect is clamped anyway */
     int2 rmin, rmax;
     tile_rect(pix, radius, grid_x, grid_y, &rmin, &rmax);
     int area = (rmax.x - rmin.x) * (rmax.y - rmin.y);
@@ -345,31 +332,31 @@ __kernel void project_bwd(
 #endif
 #if SH_DEGREE > 1
         float xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
-        b[4] = C2_0 * xy; b[5] = C2_1 * yz; b[6] = C2_2 * (2.f * zz - xx - yy);
-        b[7] = C2_3 * xz; b[8] = C2_4 * (xx - yy);
+        b[4] = SH_C2_0 * xy; b[5] = SH_C2_1 * yz; b[6] = SH_C2_2 * (2.f * zz - xx - yy);
+        b[7] = SH_C2_3 * xz; b[8] = SH_C2_4 * (xx - yy);
         float3 s4 = LD3(4, sh), s5 = LD3(5, sh), s6 = LD3(6, sh), s7 = LD3(7, sh),
                s8 = LD3(8, sh);
-        ddx += C2_0 * y * s4 - C2_2 * 2.f * x * s6 + C2_3 * z * s7 + C2_4 * 2.f * x * s8;
-        ddy += C2_0 * x * s4 + C2_1 * z * s5 - C2_2 * 2.f * y * s6 - C2_4 * 2.f * y * s8;
-        ddz += C2_1 * y * s5 + C2_2 * 4.f * z * s6 + C2_3 * x * s7;
+        ddx += SH_C2_0 * y * s4 - SH_C2_2 * 2.f * x * s6 + SH_C2_3 * z * s7 + SH_C2_4 * 2.f * x * s8;
+        ddy += SH_C2_0 * x * s4 + SH_C2_1 * z * s5 - SH_C2_2 * 2.f * y * s6 - SH_C2_4 * 2.f * y * s8;
+        ddz += SH_C2_1 * y * s5 + SH_C2_2 * 4.f * z * s6 + SH_C2_3 * x * s7;
 #endif
 #if SH_DEGREE > 2
-        b[9] = C3_0 * y * (3.f * xx - yy); b[10] = C3_1 * xy * z;
-        b[11] = C3_2 * y * (4.f * zz - xx - yy); b[12] = C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy);
-        b[13] = C3_4 * x * (4.f * zz - xx - yy); b[14] = C3_5 * z * (xx - yy);
-        b[15] = C3_6 * x * (xx - 3.f * yy);
+        b[9] = SH_C3_0 * y * (3.f * xx - yy); b[10] = SH_C3_1 * xy * z;
+        b[11] = SH_C3_2 * y * (4.f * zz - xx - yy); b[12] = SH_C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy);
+        b[13] = SH_C3_4 * x * (4.f * zz - xx - yy); b[14] = SH_C3_5 * z * (xx - yy);
+        b[15] = SH_C3_6 * x * (xx - 3.f * yy);
         float3 s9 = LD3(9, sh), s10 = LD3(10, sh), s11 = LD3(11, sh),
                s12 = LD3(12, sh), s13 = LD3(13, sh), s14 = LD3(14, sh),
                s15 = LD3(15, sh);
-        ddx += C3_0 * 6.f * xy * s9 + C3_1 * yz * s10 - C3_2 * 2.f * xy * s11
-             - C3_3 * 6.f * xz * s12 + C3_4 * (4.f * zz - 3.f * xx - yy) * s13
-             + C3_5 * 2.f * xz * s14 + C3_6 * 3.f * (xx - yy) * s15;
-        ddy += C3_0 * 3.f * (xx - yy) * s9 + C3_1 * xz * s10
-             + C3_2 * (4.f * zz - xx - 3.f * yy) * s11 - C3_3 * 6.f * yz * s12
-             - C3_4 * 2.f * xy * s13 - C3_5 * 2.f * yz * s14 - C3_6 * 6.f * xy * s15;
-        ddz += C3_1 * xy * s10 + C3_2 * 8.f * yz * s11
-             + C3_3 * (6.f * zz - 3.f * xx - 3.f * yy) * s12 + C3_4 * 8.f * xz * s13
-             + C3_5 * (xx - yy) * s14;
+        ddx += SH_C3_0 * 6.f * xy * s9 + SH_C3_1 * yz * s10 - SH_C3_2 * 2.f * xy * s11
+             - SH_C3_3 * 6.f * xz * s12 + SH_C3_4 * (4.f * zz - 3.f * xx - yy) * s13
+             + SH_C3_5 * 2.f * xz * s14 + SH_C3_6 * 3.f * (xx - yy) * s15;
+        ddy += SH_C3_0 * 3.f * (xx - yy) * s9 + SH_C3_1 * xz * s10
+             + SH_C3_2 * (4.f * zz - xx - 3.f * yy) * s11 - SH_C3_3 * 6.f * yz * s12
+             - SH_C3_4 * 2.f * xy * s13 - SH_C3_5 * 2.f * yz * s14 - SH_C3_6 * 6.f * xy * s15;
+        ddz += SH_C3_1 * xy * s10 + SH_C3_2 * 8.f * yz * s11
+             + SH_C3_3 * (6.f * zz - 3.f * xx - 3.f * yy) * s12 + SH_C3_4 * 8.f * xz * s13
+             + SH_C3_5 * (xx - yy) * s14;
 #endif
 #if GRAD_SH
         for (int k = 0; k < (SH_DEGREE + 1) * (SH_DEGREE + 1); ++k) ST3(b[k] * g, k, dsh);

@@ -26,11 +26,10 @@ import torch
 
 from gavatar_cl import rasterize_gaussians
 from gavatar_cl.camera import fov_K, settings_from_K
-from gavatar_cl.settings import TILE
+from gavatar_cl.constants import ALPHA_MAX, ALPHA_MIN, NEAR_Z, T_MIN, TILE
 
 U = 2.0 ** -24
 BG = (0.1, 0.2, 0.3)
-ALPHA_MIN, ALPHA_MAX, T_MIN, NEAR_Z = 1.0 / 255.0, 0.99, 1e-4, 0.2  # kernels/common.h
 
 # (backend, dtype): the kernels take float32 only; the reference also runs in float64.
 CASES = [("opencl", torch.float32), ("torch", torch.float32), ("torch", torch.float64)]

@@ -11,8 +11,8 @@ import torch
 
 import gavatar_cl
 from gavatar_cl import compat
+from gavatar_cl.constants import SH_C0
 from gavatar_cl.reference import blend as ref_blend
-from gavatar_cl.reference.project import SH_C0
 from gavatar_cl.rendering import rasterize_gaussians
 from tests.helpers import U32, as_dtype, camera, random_scene, tol
 

@@ -1,7 +1,9 @@
 """Program build: one ``kernels/<stage>.cl`` per stage, variants by ``-D`` options.
 
-Binaries are cached on disk by pyopencl (keyed by source, options and device); the runtime
-keeps built programs in memory.
+Every build gets the shared constants and record layouts of ``gavatar_cl/constants.py`` as
+``-D`` options (kernels/common.h refuses to compile without them). Binaries are cached on
+disk by pyopencl (keyed by source, options and device); the runtime keeps built programs in
+memory.
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import sys
 from pathlib import Path
 
 import pyopencl as cl
+
+from gavatar_cl.constants import c_literal, kernel_defines
 
 
 def kernels_dir() -> Path:
@@ -31,23 +35,29 @@ def kernels_dir() -> Path:
     )
 
 
-def _fmt(value) -> str:
-    if isinstance(value, bool):
-        return str(int(value))
-    if isinstance(value, float):
-        return repr(float(value)) + "f"
-    return str(value)
+def _variant_options(defines: dict) -> list[str]:
+    return [f"-D{k}={c_literal(v)}" for k, v in sorted(defines.items())]
+
+
+def build_options(defines: dict | None = None) -> list[str]:
+    """Options of a build with the variant ``defines``: OpenCL C 1.2, the kernels folder on
+    the include path, the shared constants, then the variant."""
+    shared = [f"-D{k}={v}" for k, v in kernel_defines().items()]
+    return ["-cl-std=CL1.2", f"-I{kernels_dir()}"] + shared + _variant_options(defines or {})
+
+
+def build_source(context: cl.Context, src: str, defines: dict | None = None) -> cl.Program:
+    """Build OpenCL C ``src`` (which may include the kernels' headers) as the stages are."""
+    return cl.Program(context, src).build(options=build_options(defines))
 
 
 def build(context: cl.Context, stage: str, defines: dict) -> cl.Program:
-    kdir = kernels_dir()
-    path = kdir / f"{stage}.cl"
+    path = kernels_dir() / f"{stage}.cl"
     if not path.is_file():
         raise RuntimeError(f"no kernel source {path}")
     # pyopencl's binary cache hashes the #include'd headers too, so edits rebuild.
-    src = path.read_text()
-    opts = ["-cl-std=CL1.2", f"-I{kdir}"] + [f"-D{k}={_fmt(v)}" for k, v in sorted(defines.items())]
     try:
-        return cl.Program(context, src).build(options=opts)
+        return build_source(context, path.read_text(), defines)
     except cl.RuntimeError as exc:
-        raise RuntimeError(f"building kernels/{stage}.cl with {opts[2:]} failed:\n{exc}") from exc
+        raise RuntimeError(f"building kernels/{stage}.cl with {_variant_options(defines)} "
+                           f"failed:\n{exc}") from exc

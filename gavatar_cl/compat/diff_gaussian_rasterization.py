@@ -16,6 +16,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from gavatar_cl.constants import NEAR_Z
 from gavatar_cl.rendering import rasterize_gaussians
 from gavatar_cl.settings import RasterSettings
 
@@ -71,10 +72,10 @@ class GaussianRasterizer(nn.Module):
         self.options = options
 
     def markVisible(self, positions: torch.Tensor) -> torch.Tensor:  # noqa: N802 (graphdeco)
-        """True where a point lies in front of the near plane (view z > 0.2)."""
+        """True where a point lies in front of the near plane (view z > NEAR_Z = 0.2)."""
         V = self.raster_settings.viewmatrix.to(positions)
         z = positions @ V[:3, 2] + V[3, 2]
-        return z > 0.2
+        return z > NEAR_Z
 
     def forward(self, means3D, means2D, opacities, shs=None, colors_precomp=None, scales=None,
                 rotations=None, cov3D_precomp=None):

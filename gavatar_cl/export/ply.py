@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from gavatar_cl.constants import SH_C0  # the degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 from gavatar_cl.data import io
 
-SH_C0 = 0.28209479177387814  #: the degree-0 real spherical harmonic, 1 / (2 sqrt(pi))
 #: Logit written for a fixed opacity of 1 (the paper's avatars): finite, and large enough
 #: that float32 sigmoid(18) = 1 - 1.5e-8 rounds to exactly 1.0 (it does from 17.33 on), so
 #: a viewer computes the very alpha our rasterizer uses; float64 readers get 0.99999998.

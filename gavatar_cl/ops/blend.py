@@ -11,9 +11,11 @@ import torch
 from gavatar_cl.binning import Binning
 from gavatar_cl.cl import get_runtime
 from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32
-from gavatar_cl.settings import TILE, RasterSettings
+from gavatar_cl.constants import GRAD_SLOTS, SPLAT_RECORD, TILE
+from gavatar_cl.settings import RasterSettings
 
-NG = 9  # per-intersection gradient: mean2d(2) conic(3) opacity(1) colour(3)
+NG = GRAD_SLOTS.width  # per-intersection gradient: mean2d(2) conic(3) opacity(1) colour(3)
+REC = SPLAT_RECORD.width  # floats per packed splat record
 
 
 def blend_rows(rt) -> int:
@@ -35,9 +37,6 @@ def _launch_shape(rows: int, s: RasterSettings):
 
 def _variant(rows: int) -> tuple[str, dict]:
     return ("_vec", {}) if rows == 0 else ("", {"ROWS": rows})
-
-
-REC = 16  # kernels/common.h: floats per packed splat record
 
 
 def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
@@ -128,9 +127,11 @@ class _Blend(torch.autograd.Function):
             tr.launch("backward", rt.kernel("blend_bwd", "reduce_slots", var), (n,), None,
                       i32(n), tr.input(b.slot_offset), tr.input(b.tiles), slot_grads,
                       tr.output(per_gauss))
-        return (per_gauss[:, 0:2] if need[0] else None, per_gauss[:, 2:5] if need[1] else None,
-                per_gauss[:, 5] if opac else None, per_gauss[:, 6:9] if col else None, g_bg,
-                None, None)
+        slot = GRAD_SLOTS.slice
+        return (per_gauss[:, slot("mean2d")] if need[0] else None,
+                per_gauss[:, slot("conic")] if need[1] else None,
+                per_gauss[:, GRAD_SLOTS.offset("opacity")] if opac else None,
+                per_gauss[:, slot("color")] if col else None, g_bg, None, None)
 
 
 def blend(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor | None,

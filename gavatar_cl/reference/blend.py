@@ -11,9 +11,9 @@ from __future__ import annotations
 import torch
 
 from gavatar_cl.binning import Binning
-from gavatar_cl.settings import TILE, RasterSettings
+from gavatar_cl.constants import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE
+from gavatar_cl.settings import RasterSettings
 
-ALPHA_MIN, ALPHA_MAX, T_MIN = 1.0 / 255.0, 0.99, 1e-4
 _BATCH_ELEMS = 1 << 22  # pixels x splats per batch of tiles: bounds the memory of a batch
 
 

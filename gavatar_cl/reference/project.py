@@ -8,15 +8,21 @@ from __future__ import annotations
 
 import torch
 
-from gavatar_cl.settings import TILE, RasterSettings
-
-NEAR_Z, W_EPS, FRUSTUM_CLAMP, LOWPASS = 0.2, 1e-7, 1.3, 0.3
-SH_C0 = 0.28209479177387814
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+from gavatar_cl.constants import (
+    FRUSTUM_CLAMP,
+    LOWPASS,
+    MIN_LAMBDA,
+    NEAR_Z,
+    RADIUS_MAX,
+    SH_C0,
+    SH_C1,
+    SH_C2,
+    SH_C3,
+    SIGMA_EXTENT,
+    TILE,
+    W_EPS,
+)
+from gavatar_cl.settings import RasterSettings
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -139,12 +145,12 @@ def _project(means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
 
     with torch.no_grad():
         mid = 0.5 * (a + c)
-        disc = torch.sqrt(torch.clamp_min(mid * mid - det, 0.1))
-        radius = torch.ceil(3.0 * torch.sqrt(torch.maximum(mid + disc, mid - disc)))
+        disc = torch.sqrt(torch.clamp_min(mid * mid - det, MIN_LAMBDA))
+        radius = torch.ceil(SIGMA_EXTENT * torch.sqrt(torch.maximum(mid + disc, mid - disc)))
         fin = (torch.isfinite(radius) & torch.isfinite(means2d).all(1)
                & torch.isfinite(conics).all(1))
         ok = ok & fin
-        radius = torch.where(ok, radius, torch.zeros_like(radius)).clamp_max(2.0**30)
+        radius = torch.where(ok, radius, torch.zeros_like(radius)).clamp_max(RADIUS_MAX)
         m2 = torch.where(ok[:, None], means2d, torch.zeros_like(means2d))
         gx, gy = settings.grid
         rect_min, rect_max = tile_rect(m2, radius, gx, gy)
