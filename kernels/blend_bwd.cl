@@ -19,8 +19,12 @@
  * Variants: ROWS, EXACT_ALPHA_GRAD (1: no gradient through the 0.99 cap, like
  * gsplat; 0: graphdeco's, the cap is ignored in the backward), GRAD_GEOM (means2d, conics),
  * GRAD_OPACITY, GRAD_COLOR.
+ *
+ * blend_bwd and blend_bwd_vec differ only in layout: the per-pair arithmetic of both is
+ * blend_math.h's (the one deliberate difference, division by 1 - alpha, is named there).
  */
 #include "common.h"
+#include "blend_math.h"
 
 #ifndef EXACT_ALPHA_GRAD
 #define EXACT_ALPHA_GRAD 0
@@ -83,7 +87,7 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
             db[p] = ok ? dimage[2 * hw + pix] : 0.f;
             /* final_T enters the image through T bg and is an output itself: both give
              * dL/dalpha_j the term -final_T / (1 - alpha_j) times this */
-            bgdot[p] = bg_r * dr[p] + bg_g * dg[p] + bg_b * db[p] + (ok ? dfinal_T[pix] : 0.f);
+            bgdot[p] = BWD_BGDOT(bg_r, bg_g, bg_b, dr[p], dg[p], db[p], ok ? dfinal_T[pix] : 0.f);
             acc_r[p] = 0.f; acc_g[p] = 0.f; acc_b[p] = 0.f;
             last_a[p] = 0.f; last_r[p] = 0.f; last_g[p] = 0.f; last_b[p] = 0.f;
             my_last = imax(my_last, last[p]);
@@ -130,31 +134,21 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
                         float G;
                         float alpha = splat_alpha(con, o, dx, dy, &G);
                         if (alpha == 0.0f) continue;
-                        T[p] = T[p] / (1.f - alpha);
-                        float wgt = alpha * T[p];
-                        gsum[GSLOT_COLOR_R] += wgt * dr[p];
-                        gsum[GSLOT_COLOR_G] += wgt * dg[p];
-                        gsum[GSLOT_COLOR_B] += wgt * db[p];
-                        acc_r[p] = last_a[p] * last_r[p] + (1.f - last_a[p]) * acc_r[p];
-                        acc_g[p] = last_a[p] * last_g[p] + (1.f - last_a[p]) * acc_g[p];
-                        acc_b[p] = last_a[p] * last_b[p] + (1.f - last_a[p]) * acc_b[p];
+                        T[p] = BWD_OVER_1MA(T[p], alpha);
+                        float wgt = FWD_WEIGHT(T[p], alpha);
+                        BWD_ADD_COLOR_GRAD(gsum, wgt, dr[p], dg[p], db[p]);
+                        acc_r[p] = BWD_BEHIND(acc_r[p], last_a[p], last_r[p]);
+                        acc_g[p] = BWD_BEHIND(acc_g[p], last_a[p], last_g[p]);
+                        acc_b[p] = BWD_BEHIND(acc_b[p], last_a[p], last_b[p]);
                         last_r[p] = col.x; last_g[p] = col.y; last_b[p] = col.z;
-                        float dL_da = (col.x - acc_r[p]) * dr[p] + (col.y - acc_g[p]) * dg[p]
-                                    + (col.z - acc_b[p]) * db[p];
-                        dL_da *= T[p];
+                        float dL_da = BWD_DL_DALPHA(col, acc_r[p], acc_g[p], acc_b[p], dr[p],
+                                                    dg[p], db[p], T[p],
+                                                    BWD_OVER_1MA(-Tfin[p], alpha), bgdot[p]);
                         last_a[p] = alpha;
-                        dL_da += (-Tfin[p] / (1.f - alpha)) * bgdot[p];
 #if EXACT_ALPHA_GRAD
-                        if (o * G > ALPHA_MAX) continue;   /* capped: alpha does not move */
+                        if (BWD_CAPPED(o, G)) continue;   /* capped: alpha does not move */
 #endif
-                        gsum[GSLOT_OPACITY] += G * dL_da;
-                        float dL_dG = o * dL_da;
-                        float gdx = G * dx, gdy = G * dy;
-                        gsum[GSLOT_MEAN2D_X] += dL_dG * (-gdx * con.x - gdy * con.y);
-                        gsum[GSLOT_MEAN2D_Y] += dL_dG * (-gdy * con.z - gdx * con.y);
-                        gsum[GSLOT_CONIC_A] += -0.5f * gdx * dx * dL_dG;
-                        gsum[GSLOT_CONIC_B] += -gdx * dy * dL_dG;
-                        gsum[GSLOT_CONIC_C] += -0.5f * gdy * dy * dL_dG;
+                        BWD_ADD_GEOM_GRAD(float, gsum, G, dL_da, o, dx, dy, con);
                     }
                 }
             }
@@ -232,7 +226,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         T[r] = vload16(0, t); Tfin[r] = T[r]; last[r] = vload16(0, l);
         dr[r] = vload16(0, a); dg[r] = vload16(0, b); db[r] = vload16(0, c3);
         /* final_T enters through T bg and as an output: see blend_bwd */
-        bgdot[r] = bg_r * dr[r] + bg_g * dg[r] + bg_b * db[r] + vload16(0, e);
+        bgdot[r] = BWD_BGDOT(bg_r, bg_g, bg_b, dr[r], dg[r], db[r], vload16(0, e));
         acc_r[r] = (float16)(0.f); acc_g[r] = (float16)(0.f); acc_b[r] = (float16)(0.f);
         last_a[r] = (float16)(0.f); last_r[r] = (float16)(0.f); last_g[r] = (float16)(0.f);
         last_b[r] = (float16)(0.f);
@@ -247,8 +241,8 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 kv = (int16)(k);
-        float16 g0 = 0.f, g1 = 0.f, g2 = 0.f, g3 = 0.f, g4 = 0.f, g5 = 0.f, g6 = 0.f,
-                g7 = 0.f, g8 = 0.f;
+        float16 g[NG];                               /* lane-wise partial sums, GSLOT_* */
+        for (int q = 0; q < NG; ++q) g[q] = (float16)(0.f);
         int touched = 0;
         for (int r = r0; r <= r1; ++r) {
             int16 cand = cols & (kv < last[r]);
@@ -261,40 +255,28 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             int16 use = cand & (alpha > 0.0f);
             if (!any16(use)) continue;
             touched = 1;
-            float16 inv = 1.f / (1.f - alpha);       /* one division serves both uses */
+            float16 inv = BWD_RECIP_1MA(alpha);      /* one division serves both uses */
             T[r] = sel16(T[r], T[r] * inv, use);
-            float16 wgt = sel16((float16)(0.f), alpha * T[r], use);
-            g6 += wgt * dr[r]; g7 += wgt * dg[r]; g8 += wgt * db[r];
-            acc_r[r] = sel16(acc_r[r], last_a[r] * last_r[r] + (1.f - last_a[r]) * acc_r[r], use);
-            acc_g[r] = sel16(acc_g[r], last_a[r] * last_g[r] + (1.f - last_a[r]) * acc_g[r], use);
-            acc_b[r] = sel16(acc_b[r], last_a[r] * last_b[r] + (1.f - last_a[r]) * acc_b[r], use);
+            float16 wgt = sel16((float16)(0.f), FWD_WEIGHT(T[r], alpha), use);
+            BWD_ADD_COLOR_GRAD(g, wgt, dr[r], dg[r], db[r]);
+            acc_r[r] = sel16(acc_r[r], BWD_BEHIND(acc_r[r], last_a[r], last_r[r]), use);
+            acc_g[r] = sel16(acc_g[r], BWD_BEHIND(acc_g[r], last_a[r], last_g[r]), use);
+            acc_b[r] = sel16(acc_b[r], BWD_BEHIND(acc_b[r], last_a[r], last_b[r]), use);
             last_r[r] = sel16(last_r[r], (float16)(col.x), use);
             last_g[r] = sel16(last_g[r], (float16)(col.y), use);
             last_b[r] = sel16(last_b[r], (float16)(col.z), use);
-            float16 dL_da = (col.x - acc_r[r]) * dr[r] + (col.y - acc_g[r]) * dg[r]
-                          + (col.z - acc_b[r]) * db[r];
-            dL_da = dL_da * T[r] + (-Tfin[r] * inv) * bgdot[r];
+            float16 dL_da = BWD_DL_DALPHA(col, acc_r[r], acc_g[r], acc_b[r], dr[r], dg[r], db[r],
+                                          T[r], -Tfin[r] * inv, bgdot[r]);
             last_a[r] = sel16(last_a[r], alpha, use);
 #if EXACT_ALPHA_GRAD
-            use &= ~(o * G > ALPHA_MAX);   /* capped: alpha does not move */
+            use &= ~BWD_CAPPED(o, G);   /* capped: alpha does not move */
 #endif
             dL_da = sel16((float16)(0.f), dL_da, use);
-            g5 += G * dL_da;
-            float16 dL_dG = o * dL_da;
-            float16 gdx = G * dx, gdy = G * dy;
-            g0 += dL_dG * (-gdx * con.x - gdy * con.y);
-            g1 += dL_dG * (-gdy * con.z - gdx * con.y);
-            g2 += -0.5f * gdx * dx * dL_dG;
-            g3 += -gdx * dy * dL_dG;
-            g4 += -0.5f * gdy * dy * dL_dG;
+            BWD_ADD_GEOM_GRAD(float16, g, G, dL_da, o, dx, dy, con);
         }
         if (touched) {
             float s[NG];
-            s[GSLOT_MEAN2D_X] = hsum16(g0); s[GSLOT_MEAN2D_Y] = hsum16(g1);
-            s[GSLOT_CONIC_A] = hsum16(g2); s[GSLOT_CONIC_B] = hsum16(g3);
-            s[GSLOT_CONIC_C] = hsum16(g4); s[GSLOT_OPACITY] = hsum16(g5);
-            s[GSLOT_COLOR_R] = hsum16(g6); s[GSLOT_COLOR_G] = hsum16(g7);
-            s[GSLOT_COLOR_B] = hsum16(g8);
+            for (int q = 0; q < NG; ++q) s[q] = hsum16(g[q]);
             store_grad(grads + (size_t)slots[start + k] * NG, s);
         }
     }

@@ -16,8 +16,12 @@
  *        or the FIXED_OPACITY scalar -- and colors), ranges[num_tiles,2], bg
  *   out: image[3,H,W] (C + T bg), final_T[H,W], n_contrib[H,W] (1 + the position in the
  *        tile's list of the last splat blended; 0 if none) -- the backward's starting points.
+ *
+ * blend_fwd and blend_fwd_vec differ only in layout (pixels by branches, or rows as lane
+ * masks): the per-pair arithmetic of both is blend_math.h's.
  */
 #include "common.h"
+#include "blend_math.h"
 
 #ifndef FIXED_OPACITY
 #define FIXED_OPACITY 0
@@ -98,14 +102,16 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
                 float alpha = splat_alpha(con, o, mx - (float)(x0 + c), dy, &G);
                 if (alpha == 0.0f) continue;
                 int p = r * TILE + c;
-                float test_T = T[p] * (1.f - alpha);
+                float test_T = FWD_T_AFTER(T[p], alpha);
                 if (test_T < T_MIN) {
                     live[r] &= ~(1u << c);
                     if (!live[r]) --rows_left;
                     continue;
                 }
-                float w = alpha * T[p];
-                Cr[p] += col.x * w; Cg[p] += col.y * w; Cb[p] += col.z * w;
+                float w = FWD_WEIGHT(T[p], alpha);
+                Cr[p] = FWD_ADD(Cr[p], col.x, w);
+                Cg[p] = FWD_ADD(Cg[p], col.y, w);
+                Cb[p] = FWD_ADD(Cb[p], col.z, w);
                 T[p] = test_T;
                 last[p] = j - start + 1;
             }
@@ -168,13 +174,13 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
             int16 use = cand & (alpha > 0.0f);
             if (!any16(use)) continue;
-            float16 test_T = T[r] * (1.f - alpha);
+            float16 test_T = FWD_T_AFTER(T[r], alpha);
             int16 stop = use & (test_T < T_MIN);
             int16 blend = use & ~stop;
-            float16 w = alpha * T[r];
-            Cr[r] = sel16(Cr[r], Cr[r] + col.x * w, blend);
-            Cg[r] = sel16(Cg[r], Cg[r] + col.y * w, blend);
-            Cb[r] = sel16(Cb[r], Cb[r] + col.z * w, blend);
+            float16 w = FWD_WEIGHT(T[r], alpha);
+            Cr[r] = sel16(Cr[r], FWD_ADD(Cr[r], col.x, w), blend);
+            Cg[r] = sel16(Cg[r], FWD_ADD(Cg[r], col.y, w), blend);
+            Cb[r] = sel16(Cb[r], FWD_ADD(Cb[r], col.z, w), blend);
             T[r] = sel16(T[r], test_T, blend);
             last[r] = seli16(last[r], pos, blend);
             if (any16(stop)) {

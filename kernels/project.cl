@@ -85,11 +85,21 @@ typedef struct {
     float a, b, c;      /* 2D covariance with the low-pass */
 } proj_state;
 
+/* View-space point [p, 1] @ V (row-vector form: p' = [p,1] @ M). */
 INLINE float3 view_point(float3 p, __global const float *V)
 {
     return (float3)(p.x * V[0] + p.y * V[4] + p.z * V[8] + V[12],
                     p.x * V[1] + p.y * V[5] + p.z * V[9] + V[13],
                     p.x * V[2] + p.y * V[6] + p.z * V[10] + V[14]);
+}
+
+/* Homogeneous clip-space point [p, 1] @ P (row-vector form, as view_point). */
+INLINE float4 clip_point(float3 p, __global const float *P)
+{
+    return (float4)(p.x * P[0] + p.y * P[4] + p.z * P[8] + P[12],
+                    p.x * P[1] + p.y * P[5] + p.z * P[9] + P[13],
+                    p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
+                    p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
 }
 
 INLINE void cov2d_of(proj_state *st, const sym3 *S, __global const float *V, float fx, float fy,
@@ -184,10 +194,7 @@ __kernel void project_fwd(
     float det_inv = 1.f / det;
     float3 con = (float3)(st.c * det_inv, -st.b * det_inv, st.a * det_inv);
 
-    float4 ph = (float4)(p.x * P[0] + p.y * P[4] + p.z * P[8] + P[12],
-                         p.x * P[1] + p.y * P[5] + p.z * P[9] + P[13],
-                         p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
-                         p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
+    float4 ph = clip_point(p, P);
     float pw = 1.f / (ph.w + W_EPS);
     float2 pix = (float2)(ndc2pix(ph.x * pw, W), ndc2pix(ph.y * pw, H));
 
@@ -293,10 +300,7 @@ __kernel void project_bwd(
     dp.z += V[8] * dtx + V[9] * dty + V[10] * dtz;
 
     /* means2d = ndc2pix(ph.xy / (ph.w + eps)) */
-    float4 ph = (float4)(p.x * P[0] + p.y * P[4] + p.z * P[8] + P[12],
-                         p.x * P[1] + p.y * P[5] + p.z * P[9] + P[13],
-                         p.x * P[2] + p.y * P[6] + p.z * P[10] + P[14],
-                         p.x * P[3] + p.y * P[7] + p.z * P[11] + P[15]);
+    float4 ph = clip_point(p, P);
     float pw = 1.f / (ph.w + W_EPS);
     float2 gpix = LD2(i, dmean2d);
     float gx = gpix.x * 0.5f * (float)W, gy = gpix.y * 0.5f * (float)H;
