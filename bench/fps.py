@@ -203,10 +203,10 @@ def _avatar_frame(model, stages, pose, trans, K, E, size, backend, bg, cached):
 def avatar_worker(run: str, backend: str, sizes: list[int], frames: dict, warmup: int) -> dict:
     """Both stages of a trained run through a motion, at each size, on one backend; runs in
     its own process. ``frames``: {size: frames measured} (after ``warmup`` frames)."""
-    from gavatar_cl.animate.motion import load_motion
-    from gavatar_cl.animate.render import subject_camera
+    from gavatar_cl.animate.camera import subject_camera
     from gavatar_cl.cl import record
-    from gavatar_cl.train import load_run
+    from gavatar_cl.data.motions import load_motion
+    from gavatar_cl.runs import load_run
 
     out = []
     for stage in (1, 2):

@@ -50,7 +50,7 @@ MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth"
 
 def _base(quick: bool) -> dict:
     """The DEMO point (QUICK's toy with ``quick``): model options and render size."""
-    from gavatar_cl.demo import DEMO, QUICK
+    from gavatar_cl.app.demo import DEMO, QUICK
 
     s = QUICK if quick else DEMO
     return {"image_size": s["image_size"], **{k: s[k] for k in MODEL_KEYS},
@@ -99,11 +99,11 @@ def subject(quick: bool, cache: Path = CACHE) -> Path:
 
 def train(data: Path, run: Path, c: dict, args) -> dict:
     """Stage 1 of the DEMO schedule, stopped after ``args.iters`` iterations."""
+    from gavatar_cl.app.demo import DEMO
     from gavatar_cl.avatar.model import AvatarConfig
     from gavatar_cl.data import io
-    from gavatar_cl.demo import DEMO
+    from gavatar_cl.runs import history_path
     from gavatar_cl.train.loop import milestones
-    from gavatar_cl.train.runs import history_path
     from gavatar_cl.train.stage1 import TrainConfig, train_stage1
 
     if run.exists():
@@ -127,9 +127,9 @@ def train(data: Path, run: Path, c: dict, args) -> dict:
 
 
 def _animation_setup(run: Path, args) -> dict:
-    from gavatar_cl.animate.motion import load_motion
-    from gavatar_cl.animate.render import subject_camera
-    from gavatar_cl.train import load_run
+    from gavatar_cl.animate.camera import subject_camera
+    from gavatar_cl.data.motions import load_motion
+    from gavatar_cl.runs import load_run
 
     model, cfg, subj = load_run(run, stage=1)
     size = cfg["image_size"]
@@ -180,9 +180,9 @@ def animation_fps(runs: dict[str, Path], args) -> dict[str, dict]:
 
 
 def evaluate(run: Path, args) -> dict:
+    from gavatar_cl.app.evaluate import evaluate_run
     from gavatar_cl.data import load_subject
-    from gavatar_cl.eval.metrics import evaluate_run
-    from gavatar_cl.train.runs import read_config
+    from gavatar_cl.runs import read_config
 
     splits = load_subject(read_config(run)["data"], check_images=False).splits
     out = {}

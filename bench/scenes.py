@@ -77,8 +77,8 @@ CACHE = Path(__file__).resolve().parent / "results" / "cache"  # gitignored
 
 def demo_model_config(quick: bool = False):
     """The DEMO model options of gavatar_cl/demo.py (QUICK's toy with ``quick``)."""
+    from gavatar_cl.app.demo import DEMO, QUICK
     from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.demo import DEMO, QUICK
 
     s = QUICK if quick else DEMO
     return AvatarConfig(**{k: s[k] for k in ("query_res", "feat_channels", "feat_res",

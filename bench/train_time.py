@@ -67,7 +67,7 @@ PAPER_SCHEDULE = {
 
 
 def _history(run: Path, stage: int) -> list[dict]:
-    from gavatar_cl.train.runs import history_path
+    from gavatar_cl.runs import history_path
 
     return json.loads(history_path(run, stage).read_text())["iterations"]
 
@@ -89,8 +89,8 @@ def _data_per_iteration(data: Path, size: int, n: int = 50) -> tuple[float, floa
     """(seconds to load and resize the train split once, seconds per iteration to draw a
     batch as the loop does: the epoch's frame order and the indexing)."""
     from gavatar_cl.data import load_subject
+    from gavatar_cl.runs import split_tensors
     from gavatar_cl.train.loop import _perm
-    from gavatar_cl.train.runs import split_tensors
 
     t0 = time.perf_counter()
     subject = load_subject(data, splits=["train"])
@@ -164,7 +164,7 @@ def _train_frames(data) -> int:
 def history_phases(run: Path, skip: int = 2) -> list[dict]:
     """Median phases over a longer run's whole history (a cross-check of the short timing
     runs on a noisy machine): the curve run trained here, or the given run."""
-    from gavatar_cl.train.runs import history_path
+    from gavatar_cl.runs import history_path
 
     backend = json.loads((run / "config.json").read_text())["train"]["backend"]
     out = []
@@ -199,7 +199,7 @@ def projection(phases: list[dict], sched: dict) -> dict:
 
 def _curve_from_run(run: Path) -> dict:
     """Train PSNR per iteration and the test PSNR at each stage's end, from a finished run."""
-    from gavatar_cl.train.runs import history_path
+    from gavatar_cl.runs import history_path
 
     stages, points, t0 = [], [], 0.0
     for s in (1, 2):
@@ -229,7 +229,7 @@ def _curve_by_training(out: Path, data: Path, size: int, quick: bool, e1: int, e
                        checks1: list[int], checks2: list[int]) -> dict:
     """Train the DEMO model (QUICK's toy with ``quick``) on a compressed schedule, pausing
     (checkpoint, ``stop_after``) to evaluate test PSNR; resumes continue exactly."""
-    from gavatar_cl.eval.metrics import evaluate_run
+    from gavatar_cl.app.evaluate import evaluate_run
     from gavatar_cl.train.stage1 import TrainConfig, train_stage1
     from gavatar_cl.train.stage2 import Stage2Config, train_stage2
 
@@ -264,7 +264,7 @@ def _curve_by_training(out: Path, data: Path, size: int, quick: bool, e1: int, e
 
 
 def _demo_epochs() -> str:
-    from gavatar_cl.demo import DEMO
+    from gavatar_cl.app.demo import DEMO
 
     return f"{DEMO['epochs']} + {DEMO['stage2_epochs']} epochs of 100 frames"
 

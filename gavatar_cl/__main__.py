@@ -1,5 +1,5 @@
 import sys
 
-from gavatar_cl.cli import main
+from gavatar_cl.app.cli import main
 
 sys.exit(main())

@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from gavatar_cl.animate import MotionError, animate_run, load_motion, orbit_extrinsics
-from gavatar_cl.animate.cli import add_parsers, run_animate
+from gavatar_cl.animate import orbit_extrinsics, subject_camera
+from gavatar_cl.app.animate import animate_run
+from gavatar_cl.app.cli import add_animate_parsers, run_animate
 from gavatar_cl.data import motions
 from gavatar_cl.data.io import read_png, write_npz
+from gavatar_cl.data.motions import MotionError, load_motion
 from gavatar_cl.data.synth import camera
-from gavatar_cl.train import load_run
+from gavatar_cl.runs import load_run
 from tests.animate_helpers import tiny_run
 
 
@@ -85,8 +87,6 @@ def test_animate_from_pose_file_matches_model_render(tiny, tmp_path):
     assert (tmp_path / "out" / "m.json").is_file()
     # The frame is the avatar rendered in the file's pose with the subject's test camera.
     model, _, subj = load_run(run)
-    from gavatar_cl.animate import subject_camera
-
     K, E = subject_camera(subj, 64)
     with torch.no_grad():
         img = model.render(None, K, E, 64, 64, pose=torch.from_numpy(pose[1:2]).view(1, -1, 3),
@@ -162,14 +162,14 @@ def test_bad_pose_files_raise_motion_error(body, tmp_path):
 def test_cli_animate(tiny, tmp_path, capsys):
     run = tiny[1]
     parser = argparse.ArgumentParser()
-    add_parsers(parser.add_subparsers(dest="command"))
+    add_animate_parsers(parser.add_subparsers(dest="command"))
     write_npz(tmp_path / "smpl.npz", {"body_pose": np.zeros((3, 72), np.float32),
                                       "trans": np.zeros((3, 3), np.float32)})
     args = parser.parse_args(["animate", str(run), "--motion", str(tmp_path / "smpl.npz")])
     assert run_animate(args) == 2
     assert "poses have 24 joints, the avatar's body model (anny)" in capsys.readouterr().err
     args = parser.parse_args(["animate", str(tmp_path), "--motion", "walk"])
-    assert run_animate(args) == 1  # not a run: the TrainingError's message
+    assert run_animate(args) == 1  # not a run: the RunError's message
     assert "gavatar animate:" in capsys.readouterr().err
     args = parser.parse_args(["animate", str(run), "--motion", "squat", "--frames", "2",
                               "--size", "47", "--quiet", "--no-frames",

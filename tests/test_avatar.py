@@ -9,18 +9,22 @@ import numpy as np
 import pytest
 import torch
 
+from gavatar_cl.app.animate import animate_run
+from gavatar_cl.app.cli import main
+from gavatar_cl.app.demo import run_demo
+from gavatar_cl.app.evaluate import evaluate_run
+from gavatar_cl.app.export import export_run
 from gavatar_cl.avatar import AvatarConfig
 from gavatar_cl.data.synth import SynthConfig, generate
-from gavatar_cl.eval import evaluate_run
+from gavatar_cl.export.ply import read_ply
+from gavatar_cl.runs import RunError, load_run, read_checkpoint
 from gavatar_cl.train import (
     Stage2Config,
     TrainingError,
-    load_run,
     stage1,
     train_stage1,
     train_stage2,
 )
-from gavatar_cl.train.runs import read_checkpoint
 from gavatar_cl.train.stage1 import TrainConfig
 from gavatar_cl.train.stage2 import read_export
 
@@ -128,7 +132,7 @@ def test_nan_loss_stops_with_clear_error(subject, tmp_path, monkeypatch):
 def test_corrupt_checkpoint_refused(trained, tmp_path):
     (tmp_path / "config.json").write_text((trained[0] / "config.json").read_text())
     (tmp_path / "stage1.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(TrainingError, match="corrupt"):
+    with pytest.raises(RunError, match="corrupt"):
         load_run(tmp_path)
 
 
@@ -137,7 +141,7 @@ def test_mismatched_checkpoint_refused(trained, tmp_path):
     cfg = json.loads((trained[0] / "config.json").read_text())
     cfg["model"]["query_res"] = 48  # another model: fewer Gaussians
     (tmp_path / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(TrainingError, match="Gaussians"):
+    with pytest.raises(RunError, match="Gaussians"):
         load_run(tmp_path)
 
 
@@ -201,7 +205,7 @@ def test_export_has_refined_train_poses_and_test_split(subject, tmp_path):
 def test_stage2_refuses_unfinished_stage1(subject, tmp_path):
     train_stage1(subject, tmp_path, _cfg(), AvatarConfig(**MODEL), progress=False,
                  stop_after=2)
-    with pytest.raises(TrainingError, match="stage 1 stopped at iteration 2 of 90"):
+    with pytest.raises(RunError, match="stage 1 stopped at iteration 2 of 90"):
         train_stage2(tmp_path, Stage2Config(epochs=1), progress=False)
 
 
@@ -226,8 +230,6 @@ def test_eval_after_stage2(trained2):
 
 
 def test_cli_stage2_and_resume(trained, tmp_path, capsys):
-    from gavatar_cl.cli import main
-
     run = tmp_path / "run"
     shutil.copytree(trained[0], run)
     small = ["--stage2-epochs", "1", "--ckpt-every", "0", "--quiet"]
@@ -241,10 +243,6 @@ def test_cli_stage2_and_resume(trained, tmp_path, capsys):
 
 
 def test_animate_and_export_after_stage2(trained2, tmp_path):
-    from gavatar_cl.animate import animate_run
-    from gavatar_cl.export.avatar import export_run
-    from gavatar_cl.export.ply import read_ply
-
     run, _ = trained2
     r = animate_run(run, "squat", tmp_path / "squat.mp4", n_frames=3, stage=2,
                     write_frames=False, progress=False)
@@ -256,8 +254,6 @@ def test_animate_and_export_after_stage2(trained2, tmp_path):
 
 def test_demo_quick(tmp_path):
     """The main job end to end on a toy subject: both stages, eval, animation, report."""
-    from gavatar_cl.demo import run_demo
-
     r = run_demo(tmp_path, quick=True)
     run = tmp_path / "run"
     for s in ("1", "2"):
@@ -282,14 +278,12 @@ def test_checkpoint_of_another_body_refused(trained, tmp_path):
     ck = torch.load(trained[0] / "stage1.pt", weights_only=False)
     ck["body"] = "smpl"
     torch.save(ck, tmp_path / "stage1.pt")
-    with pytest.raises(TrainingError, match="made for body 'smpl'"):
+    with pytest.raises(RunError, match="made for body 'smpl'"):
         load_run(tmp_path)
 
 
 def test_cli_train_refuses_invalid_data_folder(subject, tmp_path, capsys):
     """A data folder that fails validation: exit 1 with the loader's list of problems."""
-    from gavatar_cl.cli import main
-
     bad = tmp_path / "bad"
     shutil.copytree(subject, bad)
     (bad / "train" / "cam_parms.npz").unlink()

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
+from gavatar_cl.app.cli import main
 from gavatar_cl.body import load_anny
 from gavatar_cl.camera import look_at
 from gavatar_cl.data import SPLITS, load_subject, synth
-from gavatar_cl.data.render import Lighting, render_mesh
+from gavatar_cl.data.raycast import Lighting, render_mesh
 from gavatar_cl.data.texture import HAIR, SHIRT, SHOES, SKIN, TROUSERS, classify
 
 SMALL = synth.SynthConfig(size=64, n_train=4, n_test=2, n_novel_pose=4, n_novel_view=3,
@@ -203,8 +204,6 @@ def test_other_options_into_the_same_folder_are_refused(tmp_path, subject, body)
 
 
 def test_cli(tmp_path, capsys):
-    from gavatar_cl.cli import main
-
     out = tmp_path / "cli"
     args = ["synth", "--out", str(out), "--size", "32", "--train", "2", "--test", "1",
             "--novel-pose", "2", "--novel-view", "1", "--motions", "squat", "--seed", "1",

@@ -8,21 +8,22 @@ import numpy as np
 import pytest
 import torch
 
-from gavatar_cl.animate import load_motion, subject_camera
-from gavatar_cl.animate.cli import add_parsers, run_export
+from gavatar_cl.animate import subject_camera
+from gavatar_cl.app.cli import add_animate_parsers, run_export
+from gavatar_cl.app.export import export_run
 from gavatar_cl.camera import settings_from_K
+from gavatar_cl.data.motions import load_motion
 from gavatar_cl.export import (
     OPAQUE_LOGIT,
     SH_C0,
     PlyError,
     decode_gaussians,
-    export_run,
     property_names,
     read_ply,
     write_ply,
 )
 from gavatar_cl.rendering import rasterize_gaussians
-from gavatar_cl.train import load_run
+from gavatar_cl.runs import load_run
 from tests.animate_helpers import tiny_run
 
 
@@ -167,7 +168,7 @@ def test_read_ply_refuses_bad_files(tmp_path):
 
 def test_cli_export(run, tmp_path, capsys):
     parser = argparse.ArgumentParser()
-    add_parsers(parser.add_subparsers(dest="command"))
+    add_animate_parsers(parser.add_subparsers(dest="command"))
     out = tmp_path / "w.ply"
     args = parser.parse_args(["export", str(run), "--out", str(out), "--motion", "walk",
                               "--frame", "1", "--frames", "3"])

@@ -1,15 +1,9 @@
-"""Animate a trained avatar: drive it with a motion (:mod:`~.motion`) and render frames
-and a video (:mod:`~.render`); the ``gavatar animate`` / ``gavatar export`` commands
-(:mod:`~.cli`)."""
+"""What filming a trained avatar needs: cameras (the subject's own, a turntable orbit;
+:mod:`~.camera`) and video files (:mod:`~.video`). The motions are
+:mod:`gavatar_cl.data.motions`; the ``gavatar animate`` job is :mod:`gavatar_cl.app.animate`."""
 
-from gavatar_cl.animate.motion import (
-    MOTION_NAMES,
-    STATIC_POSES,
-    MotionError,
-    load_motion,
-    load_pose_file,
-)
-from gavatar_cl.animate.render import animate_run, orbit_extrinsics, subject_camera
+from gavatar_cl.animate.camera import orbit_extrinsics, subject_camera
+from gavatar_cl.animate.video import VideoFile, gif_bytes, prune_frames, to_uint8
 
-__all__ = ["MOTION_NAMES", "STATIC_POSES", "MotionError", "animate_run", "load_motion",
-           "load_pose_file", "orbit_extrinsics", "subject_camera"]
+__all__ = ["VideoFile", "gif_bytes", "orbit_extrinsics", "prune_frames", "subject_camera",
+           "to_uint8"]

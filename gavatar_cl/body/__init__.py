@@ -3,10 +3,11 @@ the free default body Anny, and UV-space sampling.
 
 Submodules: ``model`` (BodyModel, posing), ``kinematics`` (rotations, FK), ``weights``
 (dense <-> sparse skinning weights), ``smpl`` (SMPL/SMPL+H/SMPL-X files), ``anny`` (Anny
-conversion and cache), ``uv`` (UV rasterisation, samples, posed position maps). Anny is
-imported lazily: ``load_anny`` needs the ``anny`` package only on a cache miss.
+conversion and cache), ``uv`` (UV rasterisation, samples, posed position maps). The
+``anny`` package itself is imported only on a cache miss of ``load_anny``.
 """
 
+from gavatar_cl.body.anny import load_anny
 from gavatar_cl.body.kinematics import (
     FKResult,
     as_rotation_matrices,
@@ -19,14 +20,6 @@ from gavatar_cl.body.model import BodyModel, PosedBody
 from gavatar_cl.body.smpl import SMPLFileError, load_smpl
 from gavatar_cl.body.uv import UVSamples, posed_position_map, rasterize_uv, sample_uv
 from gavatar_cl.body.weights import dense_to_sparse, sparse_to_dense
-
-
-def load_anny(*args, **kwargs) -> BodyModel:
-    """See :func:`gavatar_cl.body.anny.load_anny`."""
-    from gavatar_cl.body.anny import load_anny as _load
-
-    return _load(*args, **kwargs)
-
 
 __all__ = [
     "BodyModel", "PosedBody", "FKResult", "UVSamples", "SMPLFileError",

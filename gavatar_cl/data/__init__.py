@@ -1,6 +1,7 @@
-"""Subject data: the on-disk layout and its validating loader (:mod:`~.dataset`), and the
-synthetic default subject (:mod:`~.synth`, with :mod:`~.texture`, :mod:`~.motions`,
-:mod:`~.render`). ``synth`` is imported on demand (it needs Embree via ``embreex``)."""
+"""Subject data: the on-disk layout and its validating loader (:mod:`~.dataset`), the
+motions that drive a body (:mod:`~.motions`), and the synthetic default subject
+(:mod:`~.synth`, with :mod:`~.texture` and :mod:`~.raycast`, the ray-cast ground-truth
+renderer). ``synth`` is imported on demand (it needs Embree via ``embreex``)."""
 
 from gavatar_cl.data.dataset import (
     POSE_FILE,

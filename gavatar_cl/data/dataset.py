@@ -59,7 +59,9 @@ import os
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from gavatar_cl.body import load_anny, load_smpl
 from gavatar_cl.data.io import read_png
 
 FORMAT = "gavatar_cl.subject"
@@ -155,15 +157,11 @@ class Subject:
         the user's model file ``smpl_path`` (SMPL cannot be shipped)."""
         name = self.body_model_name
         if name == "anny":
-            from gavatar_cl.body import load_anny
-
             return load_anny(self.metadata["body_model"].get("phenotype"), **kwargs)
         if name == "smpl":
             if smpl_path is None:
                 raise ValueError(f"{self.root}: the poses are SMPL poses; pass the path of "
                                  f"your SMPL model file (smpl_path=...)")
-            from gavatar_cl.body import load_smpl
-
             return load_smpl(smpl_path, **kwargs)
         raise ValueError(f"{self.root}: unknown body model {name!r}")
 
@@ -180,8 +178,6 @@ def read_pose_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     try:
         if path.suffix.lower() in (".pth", ".pt"):
-            import torch
-
             raw = torch.load(path, map_location="cpu", weights_only=True)
         else:
             with np.load(path, allow_pickle=False) as z:

@@ -3,7 +3,7 @@
 :func:`generate` builds the subject described in :mod:`gavatar_cl.data.dataset` (the
 on-disk layout): Anny at a phenotype, a texture painted from its body-part segmentation
 (:mod:`~gavatar_cl.data.texture`), the motions of :mod:`~gavatar_cl.data.motions` with the
-feet kept on the floor, and images rendered by ray casting (:mod:`~gavatar_cl.data.render`)
+feet kept on the floor, and images rendered by ray casting (:mod:`~gavatar_cl.data.raycast`)
 from a static camera (the novel-view split orbits it around the subject).
 
 Re-running with the same options skips frames already on disk (each file is written
@@ -22,11 +22,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+import gavatar_cl
+from gavatar_cl.body import load_anny
 from gavatar_cl.camera import fov_K, look_at
 from gavatar_cl.data import io, motions
 from gavatar_cl.data.dataset import FORMAT, FORMAT_VERSION, POSE_FILE, SPLITS, frame_name
-from gavatar_cl.data.render import Lighting, render_mesh
+from gavatar_cl.data.raycast import Lighting, render_mesh
 from gavatar_cl.data.texture import paint_texture
 
 #: Camera: distance (m) from the subject's vertical axis, height of the optical axis above
@@ -100,8 +103,6 @@ def _splits(cfg: SynthConfig, rig: motions.Rig) -> dict[str, tuple[np.ndarray, f
 
 
 def _metadata(cfg: SynthConfig, body, counts: dict[str, int]) -> dict:
-    import gavatar_cl
-
     return {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "body_model": {"name": "anny", "anny_version": body.extras["anny_version"],
@@ -140,10 +141,6 @@ def generate(out: str | os.PathLike, config: SynthConfig | None = None, *,
             run; used to test resuming).
     Returns the folder.
     """
-    from tqdm import tqdm
-
-    from gavatar_cl.body import load_anny
-
     cfg = config or SynthConfig()
     out = Path(out)
     if body is None:

@@ -1,6 +1,6 @@
-"""Image metrics and evaluation of trained runs."""
+"""Image metrics: PSNR, SSIM, LPIPS (from local weights) and the comparison grid."""
 
 from gavatar_cl.eval.lpips import LPIPS, LPIPSWeightsError
-from gavatar_cl.eval.metrics import evaluate_run, psnr, ssim, write_grid
+from gavatar_cl.eval.metrics import psnr, ssim, write_grid
 
-__all__ = ["LPIPS", "LPIPSWeightsError", "evaluate_run", "psnr", "ssim", "write_grid"]
+__all__ = ["LPIPS", "LPIPSWeightsError", "psnr", "ssim", "write_grid"]

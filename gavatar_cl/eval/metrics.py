@@ -1,10 +1,9 @@
-"""PSNR, SSIM, evaluation of a trained run on a split, and a truth | render | error grid."""
+"""Image metrics: PSNR, SSIM, and a truth | render | error grid (evaluating a whole run is
+:mod:`gavatar_cl.app.evaluate`)."""
 
 from __future__ import annotations
 
-import json
 import os
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -56,85 +55,3 @@ def write_grid(path: str | os.PathLike, truth: torch.Tensor, render: torch.Tenso
         rows.append(torch.cat([t, r.clamp(0, 1), err], -1))
     img = torch.cat(rows, -2).permute(1, 2, 0).detach().numpy()
     io.write_png(path, (img * 255 + 0.5).astype(np.uint8))
-
-
-@torch.no_grad()
-def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | None = None,
-                 data: str | os.PathLike | None = None, grid: bool = True,
-                 max_frames: int | None = None, stage: int | None = None,
-                 lpips_weights: str | None = None, loaded: tuple | None = None) -> dict:
-    """Render a trained run's avatar for every frame of ``split`` (test / novel_pose /
-    novel_view / train) with the split's poses and cameras, and compare with the images.
-
-    The train split uses the refined per-frame poses; other splits use the data's poses.
-    ``stage`` 1 or 2 (None: the latest trained); stage 2 feeds each frame's own pose to the
-    pose encoder. ``lpips_weights``: a local LPIPS file adds LPIPS (inputs normalised to
-    [-1, 1] as LPIPS expects). Returns {"split", "stage", "frames", "psnr", "ssim",
-    ["lpips",] "psnr_per_frame"}; writes ``RUN/eval/stage{N}/{split}.json`` and
-    ``{split}_grid.png``. ``loaded``: the ``(model, cfg, subject)`` of
-    :func:`gavatar_cl.train.load_run` for this run and stage, to evaluate several splits
-    with one load.
-    """
-    from gavatar_cl.train.runs import load_run, split_tensors
-
-    run = Path(run)
-    model, cfg, subject = loaded or load_run(run, data=data, stage=stage)
-    stage = cfg["stage"]
-    size = cfg["image_size"]
-    if split not in subject.splits:
-        raise ValueError(f"split {split!r}: the subject has {sorted(subject.splits)}")
-    sp = subject[split]
-    images, K, ext, pose, trans = split_tensors(sp, size, model.body.num_joints)
-    if split == "train":
-        pose, trans = model.frame_pose(torch.arange(len(sp)))
-    n = len(sp) if max_frames is None else min(len(sp), max_frames)
-    be = backend or cfg["backend"]
-    renders = []
-    for i in range(n):
-        e = ext[i] if ext.ndim == 3 else ext
-        out = model.render(None, K, e, size, size, pose=pose[i:i + 1], trans=trans[i:i + 1],
-                           backend=be)
-        renders.append(out.images[0].clamp(0, 1))
-    ren = torch.stack(renders)
-    gt = images[:n]
-    p, s = psnr(ren, gt), ssim(ren, gt)
-    res = {"split": split, "stage": stage, "frames": n, "psnr": float(p.mean()),
-           "ssim": float(s.mean()), "psnr_per_frame": [round(float(x), 3) for x in p]}
-    if lpips_weights:
-        from gavatar_cl.eval.lpips import LPIPS
-
-        net = LPIPS.from_file(lpips_weights).eval()
-        res["lpips"] = float(torch.cat([net(ren[i:i + 8], gt[i:i + 8])
-                                        for i in range(0, n, 8)]).mean())
-    folder = run / "eval" / f"stage{stage}"
-    io.write_json(folder / f"{split}.json", res)
-    if grid:
-        idx = torch.linspace(0, n - 1, min(4, n)).round().long()
-        write_grid(folder / f"{split}_grid.png", gt[idx], ren[idx])
-    return res
-
-
-def main_eval(run: str, splits: list[str] | None = None, backend: str | None = None,
-              stage: int | None = None, lpips_weights: str | None = None,
-              quiet: bool = False) -> dict:
-    """Evaluate ``run`` on each split (default: every split of the subject but train);
-    print and return {split: metrics}; writes ``RUN/eval/stage{N}/metrics.json``."""
-    from gavatar_cl.train.runs import load_run
-
-    loaded = load_run(run, stage=stage)
-    stage = loaded[1]["stage"]
-    if splits is None:
-        splits = [s for s in loaded[2].splits if s != "train"]
-    out = {}
-    for s in splits:
-        r = evaluate_run(run, s, backend=backend, stage=stage, lpips_weights=lpips_weights,
-                         loaded=loaded)
-        out[s] = r
-        if not quiet:
-            extra = f", LPIPS {r['lpips']:.4f}" if "lpips" in r else ""
-            print(f"stage {stage} {s}: PSNR {r['psnr']:.2f} dB, SSIM {r['ssim']:.4f}{extra} "
-                  f"({r['frames']} frames)")
-    io.write_json(Path(run) / "eval" / f"stage{stage}" / "metrics.json",
-                  {k: {m: v[m] for m in ("psnr", "ssim", "lpips", "frames") if m in v}
-                   for k, v in out.items()})
-    return json.loads(json.dumps(out))

@@ -1,16 +1,11 @@
-"""A trained avatar's Gaussians, posed in one frame of a motion or canonical, as a 3DGS PLY."""
+"""A trained avatar's Gaussians, posed in one frame of a motion or canonical, as the arrays
+:func:`~gavatar_cl.export.ply.write_ply` takes (``gavatar export``'s job is
+:mod:`gavatar_cl.app.export`)."""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 import torch
-
-from gavatar_cl.export.ply import write_ply
-
-CANONICAL = "canonical"
 
 
 @torch.no_grad()
@@ -43,42 +38,3 @@ def avatar_gaussians(model, pose: torch.Tensor | None = None, trans: torch.Tenso
     return {"means": np32(means), "colors": np32(dec.colors[0]), "scales": np32(dec.scales[0]),
             "rotations": np32(rots),
             "opacities": None if dec.opacities is None else np32(dec.opacities[0])}
-
-
-def export_run(run: str | os.PathLike, out: str | os.PathLike,
-               motion: str | os.PathLike = CANONICAL, frame: int = 0, *,
-               n_frames: int | None = None, sh_degree: int = 3, backend: str | None = None,
-               stage: int | None = None, data: str | os.PathLike | None = None) -> dict:
-    """Write a run's avatar in frame ``frame`` of ``motion`` (or canonical) to a PLY.
-
-    Args:
-        motion: "canonical", a motion name or a pose file
-            (:func:`gavatar_cl.animate.load_motion`; ``n_frames`` as there).
-        frame: the frame of the motion.
-        sh_degree: 3 (45 zero ``f_rest``, what graphdeco's loader and SIBR expect) or 0.
-    Returns {"path", "gaussians", "motion", "frame", "stage"}.
-    Raises:
-        MotionError: a bad motion or a frame outside it.
-        TrainingError: the run cannot be loaded.
-    """
-    from gavatar_cl import backend as _backend
-    from gavatar_cl.animate.motion import MotionError, load_motion
-    from gavatar_cl.train import load_run
-
-    model, cfg, subject = load_run(run, data=data, stage=stage)
-    be = _backend.resolve(backend or cfg.get("backend"))
-    if str(motion) == CANONICAL:
-        g = avatar_gaussians(model, backend=be)
-    else:
-        if not isinstance(frame, int) or frame < 0:
-            raise MotionError(f"frame must be an integer >= 0, got {frame!r}")
-        pose, trans = load_motion(motion, model.body, n_frames,
-                                  floor=subject.metadata.get("floor_height"))
-        if frame >= pose.shape[0]:
-            raise MotionError(f"{motion}: frame {frame} asked for, the motion has "
-                              f"{pose.shape[0]} frames (0..{pose.shape[0] - 1})")
-        g = avatar_gaussians(model, pose[frame:frame + 1], trans[frame:frame + 1], backend=be)
-    n = write_ply(out, g["means"], g["colors"], g["scales"], g["rotations"], g["opacities"],
-                  sh_degree=sh_degree)
-    return {"path": str(Path(out)), "gaussians": n, "motion": str(motion),
-            "frame": None if str(motion) == CANONICAL else frame, "stage": cfg["stage"]}

@@ -10,12 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from gavatar_cl.data import io
 from gavatar_cl.eval.metrics import psnr
-from gavatar_cl.train.runs import (
+from gavatar_cl.runs import (
     Log,
-    TrainingError,
+    RunError,
     model_config_dict,
     read_checkpoint,
     write_checkpoint,
@@ -24,6 +25,12 @@ from gavatar_cl.train.runs import (
 #: One iteration: (frame indices, iteration, epoch) -> (prediction [B,3,H,W], truth,
 #: {term: (weight, value)}, {phase: seconds}).
 StepFn = Callable[[torch.Tensor, int, int], tuple]
+
+
+class TrainingError(RunError):
+    """Training cannot go on: a non-finite loss (naming the iteration and the last good
+    checkpoint) or unusable LPIPS weights. A :class:`~gavatar_cl.runs.RunError`, so whoever
+    runs a job on a run folder catches both."""
 
 
 @dataclasses.dataclass
@@ -56,8 +63,6 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
     ``lr_warmup``: the first iterations' learning rates ramp linearly up to the schedule's
     (Adam's first steps are full-sized whatever the gradient, which would knock a trained
     network off its optimum when a new stage starts)."""
-    from tqdm import tqdm
-
     iters_per_epoch = -(-n_frames // batch_size)
     total = epochs * iters_per_epoch
     it, history = 0, []

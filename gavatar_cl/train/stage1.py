@@ -16,17 +16,18 @@ import torch
 
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.data import io, load_subject
+from gavatar_cl.eval.lpips import LPIPS
 from gavatar_cl.eval.metrics import ssim
-from gavatar_cl.train.loop import Optim, fit, milestones
-from gavatar_cl.train.runs import (
+from gavatar_cl.runs import (
     Log,
-    TrainingError,
+    RunError,
     build_model,
     checkpoint_path,
     history_path,
     read_config,
     split_tensors,
 )
+from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
 
 
 @dataclasses.dataclass
@@ -66,8 +67,6 @@ def load_lpips(path: str | None, log: Log | None = None):
         if log:
             log("LPIPS: off (no --lpips-weights given; nothing is downloaded)")
         return None
-    from gavatar_cl.eval.lpips import LPIPS
-
     try:
         net = LPIPS.from_file(path)
     except (OSError, ValueError) as exc:
@@ -109,8 +108,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         stop_after: stop (with a checkpoint) after this many iterations in total, as if
             killed there; used to test resuming.
     Raises:
-        TrainingError: NaN/Inf loss (naming the iteration and the last good checkpoint), or
-            a missing, corrupt or mismatched checkpoint on resume.
+        TrainingError: NaN/Inf loss (naming the iteration and the last good checkpoint).
+        RunError: a missing, corrupt or mismatched checkpoint on resume.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -120,7 +119,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         model_cfg = AvatarConfig(**cfg["model"])
         data = cfg["data"]
         if not checkpoint_path(out, 1).is_file():
-            raise TrainingError(f"{out}: nothing to resume (no stage1.pt)")
+            raise RunError(f"{out}: nothing to resume (no stage1.pt)")
     subject = load_subject(data, splits=["train"])
     model_cfg = _resolve_model_config(model_cfg, subject)
     tr = subject["train"]

@@ -20,10 +20,9 @@ import torch
 
 from gavatar_cl.avatar.model import AvatarConfig, AvatarModel
 from gavatar_cl.data import io, load_subject
-from gavatar_cl.train.loop import Optim, fit, milestones
-from gavatar_cl.train.runs import (
+from gavatar_cl.runs import (
     Log,
-    TrainingError,
+    RunError,
     build_model,
     checkpoint_path,
     history_path,
@@ -31,6 +30,7 @@ from gavatar_cl.train.runs import (
     read_config,
     split_tensors,
 )
+from gavatar_cl.train.loop import Optim, fit, milestones
 from gavatar_cl.train.stage1 import TrainConfig, image_terms, load_lpips, offset_weight
 
 EXPORT_SPLITS = ("train", "test")
@@ -93,10 +93,10 @@ def read_export(run: str | os.PathLike, split: str, n: int) -> dict[str, torch.T
         with np.load(path) as z:
             d = {k: torch.from_numpy(z[k]) for k in ("pose", "trans", "pose_maps")}
     except (OSError, KeyError, ValueError) as exc:
-        raise TrainingError(f"{path}: missing or unreadable between-stage export ({exc})") \
+        raise RunError(f"{path}: missing or unreadable between-stage export ({exc})") \
             from None
     if d["pose"].shape[0] != n:
-        raise TrainingError(f"{path}: {d['pose'].shape[0]} frames, the {split} split has {n}")
+        raise RunError(f"{path}: {d['pose'].shape[0]} frames, the {split} split has {n}")
     return d
 
 
@@ -106,7 +106,8 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     """Train stage 2 of the run ``out``, whose stage 1 must be finished.
 
     Raises:
-        TrainingError: no finished stage 1, a mismatched checkpoint, a NaN loss.
+        RunError: no finished stage 1, a mismatched checkpoint.
+        TrainingError: a NaN loss.
     """
     out = Path(out)
     cfg = read_config(out)
@@ -121,9 +122,9 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     model = build_model(subject, AvatarConfig(**cfg["model"]))
     ck1 = read_checkpoint(checkpoint_path(out, 1), model, 1)
     if ck1["iteration"] < ck1["total_iterations"]:
-        raise TrainingError(f"{checkpoint_path(out, 1)}: stage 1 stopped at iteration "
-                            f"{ck1['iteration']} of {ck1['total_iterations']}; finish it "
-                            f"first (gavatar train --out {out} --resume)")
+        raise RunError(f"{checkpoint_path(out, 1)}: stage 1 stopped at iteration "
+                       f"{ck1['iteration']} of {ck1['total_iterations']}; finish it "
+                       f"first (gavatar train --out {out} --resume)")
     model.load_state_dict(ck1["model"])
     log = Log(out / "train.log")
     ck2 = checkpoint_path(out, 2)

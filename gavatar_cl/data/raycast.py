@@ -1,4 +1,5 @@
-"""A textured-mesh renderer: trimesh ray casting with Embree (``embreex``), no OpenGL.
+"""The synthetic subject's ground truth: a textured mesh ray-cast with trimesh and Embree
+(``embreex``), no OpenGL. Not the Gaussian rasterizer (that is :mod:`gavatar_cl.rendering`).
 
 One ray per sub-pixel sample (``supersample`` x ``supersample`` per pixel, on a regular
 grid), first hit only. At a hit the texture is sampled bilinearly at the interpolated UV
@@ -27,7 +28,9 @@ class Lighting(NamedTuple):
 DEFAULT_LIGHTING = Lighting()
 
 
-class Rendered(NamedTuple):
+class MeshRender(NamedTuple):
+    """A ray-cast mesh image (not the avatar's :class:`gavatar_cl.avatar.Rendered`)."""
+
     image: np.ndarray  #: [H, W, 3] uint8 RGB
     mask: np.ndarray  #: [H, W] uint8 coverage, 0 (background) .. 255 (fully covered)
 
@@ -74,7 +77,7 @@ def render_mesh(
     supersample: int = 3,
     lighting: Lighting | None = DEFAULT_LIGHTING,
     background=(255, 255, 255),
-) -> Rendered:
+) -> MeshRender:
     """Render a textured triangle mesh.
 
     Args:
@@ -162,4 +165,4 @@ def render_mesh(
     alpha = alpha.reshape(height, width)
     img8 = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
     mask8 = np.clip(np.rint(alpha * 255.0), 0, 255).astype(np.uint8)
-    return Rendered(img8, mask8)
+    return MeshRender(img8, mask8)

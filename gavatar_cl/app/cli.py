@@ -1,18 +1,36 @@
-"""The ``gavatar`` command."""
+"""The ``gavatar`` command: its subcommands' options, and each one's run on top of the jobs
+(:mod:`~.train`, :mod:`~.evaluate`, :mod:`~.animate`, :mod:`~.export`, :mod:`~.demo`).
+
+Exit status: 0 done; 1 the run or data cannot be loaded, or writing failed; 2 bad input
+(a bad option, an unknown motion, a bad pose file, a frame outside the motion).
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
+import pyopencl as cl
+import torch
+
+import gavatar_cl
+from gavatar_cl.app.animate import animate_run
+from gavatar_cl.app.demo import run_demo
+from gavatar_cl.app.evaluate import main_eval
+from gavatar_cl.app.export import export_run
+from gavatar_cl.app.train import train_stages
+from gavatar_cl.avatar.model import AvatarConfig
+from gavatar_cl.cl import get_runtime
+from gavatar_cl.data.dataset import DatasetError
+from gavatar_cl.data.motions import MOTION_NAMES, NOVEL_MOTIONS, MotionError
+from gavatar_cl.data.synth import SynthConfig, SynthError, generate
+from gavatar_cl.export.ply import PlyError
+from gavatar_cl.runs import RunError
+from gavatar_cl.train.stage1 import TrainConfig
+from gavatar_cl.train.stage2 import Stage2Config
+
 
 def _info(_args) -> int:
-    import pyopencl as cl
-    import torch
-
-    import gavatar_cl
-    from gavatar_cl.cl import get_runtime
-
     print(f"gavatar_cl {gavatar_cl.__version__}, torch {torch.__version__}, "
           f"backend in force: {gavatar_cl.get_backend()}")
     try:
@@ -45,8 +63,6 @@ def _phenotype(text: str) -> tuple[tuple[str, float], ...]:
 
 
 def _synth(args) -> int:
-    from gavatar_cl.data.synth import SynthConfig, SynthError, generate
-
     try:
         cfg = SynthConfig(size=args.size, n_train=args.train, n_test=args.test,
                           n_novel_pose=args.novel_pose, n_novel_view=args.novel_view,
@@ -63,8 +79,6 @@ def _synth(args) -> int:
 
 
 def _add_synth(sub) -> None:
-    from gavatar_cl.data.motions import NOVEL_MOTIONS
-
     p = sub.add_parser("synth", help="generate the synthetic default subject (Anny)",
                        description="Render a synthetic monocular video of a clothed-looking "
                        "Anny with ground truth: train/test (turning in an A-pose), "
@@ -86,9 +100,7 @@ def _add_synth(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _model_config(args):
-    from gavatar_cl.avatar.model import AvatarConfig
-
+def _model_config(args) -> AvatarConfig:
     mr = {"auto": None, "on": True, "off": False}[args.motion_refinement]
     if args.no_motion_refinement:
         mr = False
@@ -109,9 +121,6 @@ def _print_summary(r: dict) -> None:
 
 def _stage_configs(args):
     """(TrainConfig, Stage2Config) of ``gavatar train``'s options."""
-    from gavatar_cl.train.stage1 import TrainConfig
-    from gavatar_cl.train.stage2 import Stage2Config
-
     tc = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, backend=args.backend,
                      image_size=args.image_size, ckpt_every=args.ckpt_every, seed=args.seed,
                      scale_warmup_iters=args.scale_warmup, lpips_weights=args.lpips_weights)
@@ -121,15 +130,10 @@ def _stage_configs(args):
 
 
 def _train(args) -> int:
-    from gavatar_cl.data.dataset import DatasetError
-    from gavatar_cl.train import TrainingError
-
     if args.stage == "2" and args.data:
         print("gavatar train: --stage 2 continues a run's stage 1 (its data is in "
               "RUN/config.json); leave out --data", file=sys.stderr)
         return 2
-    from gavatar_cl.train.pipeline import train_stages
-
     tc, c2 = _stage_configs(args)
     stages = {"1": [1], "2": [2], "all": [1, 2]}[args.stage]
     try:
@@ -137,18 +141,14 @@ def _train(args) -> int:
                               resume=args.resume, progress=not args.quiet):
             _print_summary(r)
         if args.eval:
-            from gavatar_cl.eval.metrics import main_eval
-
             main_eval(args.out, lpips_weights=args.lpips_weights)
-    except (TrainingError, DatasetError) as exc:
+    except (RunError, DatasetError) as exc:
         print(f"gavatar train: {exc}", file=sys.stderr)
         return 1
     return 0
 
 
 def _add_model_args(p) -> None:
-    from gavatar_cl.avatar.model import AvatarConfig
-
     d = AvatarConfig()  # the defaults live there, once
     g = p.add_argument_group("model")
     g.add_argument("--query-res", type=int, default=d.query_res, help="UV query resolution")
@@ -205,13 +205,10 @@ def _add_train(sub) -> None:
 
 
 def _eval(args) -> int:
-    from gavatar_cl.eval.metrics import main_eval
-    from gavatar_cl.train import TrainingError
-
     try:
         main_eval(args.run, args.splits.split(",") if args.splits else None,
                   backend=args.backend, stage=args.stage, lpips_weights=args.lpips_weights)
-    except (TrainingError, ValueError) as exc:
+    except (RunError, ValueError) as exc:
         print(f"gavatar eval: {exc}", file=sys.stderr)
         return 1
     return 0
@@ -228,6 +225,129 @@ def _add_eval(sub) -> None:
     pe.add_argument("--lpips-weights", default=None, help="local LPIPS weights: adds LPIPS")
 
 
+def add_animate_parsers(sub) -> None:
+    """Add the ``animate`` and ``export`` subcommands to an argparse subparsers object."""
+    names = ", ".join(MOTION_NAMES)
+    p = sub.add_parser("animate", help="render a trained avatar through a motion (video)",
+                       description="Render a trained run's avatar through a motion with the "
+                       "subject's camera: PNG frames, an MP4 (or GIF) and a JSON summary "
+                       "with the render FPS, under RUN/animate/.")
+    p.add_argument("run", help="run folder")
+    p.add_argument("--motion", required=True,
+                   help=f"a motion ({names}) or a pose file (.npz / .pth with body_pose "
+                   f"and trans)")
+    p.add_argument("--out", default=None,
+                   help="video path (default RUN/animate/<motion>.mp4 or .gif)")
+    p.add_argument("--size", type=int, default=None,
+                   help="square render size (default: the run's training size)")
+    p.add_argument("--fps", type=float, default=25.0, help="video frame rate")
+    p.add_argument("--gif", action="store_true", help="write a GIF instead of an MP4")
+    p.add_argument("--turntable", action="store_true",
+                   help="orbit the camera once round the subject over the animation")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per motion (default 48; a static pose: 1, or 48 with "
+                   "--turntable), or the first N frames of a pose file")
+    p.add_argument("--backend", default=None, choices=["opencl", "torch"],
+                   help="default: the run's")
+    p.add_argument("--stage", type=int, default=None, choices=[1, 2],
+                   help="trained stage to render (default: the latest)")
+    p.add_argument("--no-frames", action="store_true", help="do not write the PNG frames")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    e = sub.add_parser("export", help="write the avatar's Gaussians to a 3DGS PLY",
+                       description="Write a trained avatar's Gaussians, canonical or posed in "
+                       "one frame of a motion, to the PLY format of 3D Gaussian Splatting "
+                       "(graphdeco) that splat viewers open.")
+    e.add_argument("run", help="run folder")
+    e.add_argument("--out", required=True, help="PLY file to write")
+    e.add_argument("--motion", default="canonical",
+                   help=f"canonical (default), a motion ({names}) or a pose file")
+    e.add_argument("--frame", type=int, default=0, help="frame of the motion")
+    e.add_argument("--frames", type=int, default=None,
+                   help="length of a named motion the frame is taken from (default 48)")
+    e.add_argument("--sh-degree", type=int, default=3, choices=[0, 3],
+                   help="3: zero higher bands, as graphdeco's loader and SIBR expect "
+                   "(default); 0: f_dc only (smaller, for web viewers)")
+    e.add_argument("--backend", default=None, choices=["opencl", "torch"])
+    e.add_argument("--stage", type=int, default=None, choices=[1, 2])
+
+
+def run_animate(args: argparse.Namespace) -> int:
+    """Run ``gavatar animate``; prints the outputs and the render FPS."""
+    # --out x.gif means a GIF even without --gif.
+    gif = args.gif or (args.out is not None and str(args.out).lower().endswith(".gif"))
+    fmt = "gif" if gif else "mp4"
+    try:
+        r = animate_run(args.run, args.motion, args.out, size=args.size, fps=args.fps,
+                        fmt=fmt, turntable=args.turntable,
+                        n_frames=args.frames, backend=args.backend, stage=args.stage,
+                        write_frames=not args.no_frames, progress=not args.quiet)
+    except MotionError as exc:
+        print(f"gavatar animate: {exc}", file=sys.stderr)
+        return 2
+    except (RunError, DatasetError, OSError) as exc:
+        print(f"gavatar animate: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:  # a bad option (size, fps, --out suffix)
+        print(f"gavatar animate: {exc}", file=sys.stderr)
+        return 2
+    warm = f", {r['fps_warm']:.2f} without the first frame" if r["fps_warm"] else ""
+    print(f"{r['frames']} frames at {r['size'][0]}x{r['size'][1]} (stage {r['stage']}, "
+          f"{r['backend']} on {r['device']}): render {r['fps']:.2f} FPS{warm}")
+    print(f"video: {r['video']}")
+    if r["frames_dir"]:
+        print(f"frames: {r['frames_dir']}")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Run ``gavatar export``."""
+    try:
+        r = export_run(args.run, args.out, args.motion, args.frame, n_frames=args.frames,
+                       sh_degree=args.sh_degree, backend=args.backend, stage=args.stage)
+    except MotionError as exc:
+        print(f"gavatar export: {exc}", file=sys.stderr)
+        return 2
+    except (RunError, DatasetError, OSError) as exc:
+        print(f"gavatar export: {exc}", file=sys.stderr)
+        return 1
+    except (PlyError, ValueError) as exc:
+        print(f"gavatar export: {exc}", file=sys.stderr)
+        return 2
+    what = "canonical" if r["frame"] is None else f"{r['motion']} frame {r['frame']}"
+    print(f"wrote {r['gaussians']} Gaussians ({what}, stage {r['stage']}) to {r['path']}")
+    return 0
+
+
+def add_demo_parser(sub) -> None:
+    """Add the ``demo`` subcommand to an argparse subparsers object."""
+    p = sub.add_parser("demo", help="the main job: synthesise, train, evaluate, animate",
+                       description="Synthesise the default subject (if absent), train both "
+                       "stages, evaluate each on every split, animate, export a PLY and "
+                       "write WORKDIR/run/report.md. Re-running continues a stopped demo.")
+    p.add_argument("--workdir", default="gavatar_demo", help="where the subject and run go")
+    p.add_argument("--data", default=None, help="use this subject folder instead")
+    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
+    p.add_argument("--lpips-weights", default=None, help="local LPIPS weights (optional)")
+    p.add_argument("--quick", action="store_true",
+                   help="a toy subject and schedule (a minute): checks the pipeline only")
+
+
+def run_demo_command(args: argparse.Namespace) -> int:
+    """Run ``gavatar demo``."""
+    try:
+        r = run_demo(args.workdir, backend=args.backend, quick=args.quick,
+                     lpips_weights=args.lpips_weights, data=args.data)
+    except (RunError, DatasetError, MotionError) as exc:
+        print(f"gavatar demo: {exc}", flush=True)
+        return 1
+    m = r["metrics"]
+    for s in ("1", "2"):
+        print(f"stage {s}: " + ", ".join(f"{k} {v['psnr']:.2f} dB" for k, v in m[s].items()))
+    print(f"total {r['steps_seconds']['total'] / 60:.1f} min")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="gavatar", description="GaussianAvatar on OpenCL")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -235,17 +355,14 @@ def main(argv: list[str] | None = None) -> int:
     _add_synth(sub)
     _add_train(sub)
     _add_eval(sub)
-    from gavatar_cl import demo
-    from gavatar_cl.animate import cli as animate_cli
-
-    animate_cli.add_parsers(sub)
-    demo.add_parser(sub)
+    add_animate_parsers(sub)
+    add_demo_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "train" and not args.resume and not args.data and args.stage != "2":
         parser.error("train: --data is required (unless --resume or --stage 2)")
     return {"info": _info, "synth": _synth, "train": _train, "eval": _eval,
-            "animate": animate_cli.run_animate, "export": animate_cli.run_export,
-            "demo": demo.main_demo}[args.command](args)
+            "animate": run_animate, "export": run_export,
+            "demo": run_demo_command}[args.command](args)
 
 
 if __name__ == "__main__":

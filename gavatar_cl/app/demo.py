@@ -1,4 +1,4 @@
-"""``gavatar demo``: the main job, end to end on the default subject.
+"""``gavatar demo``'s job: the main job, end to end on the default subject.
 
 Synthesises the default subject (if absent), trains both stages on a schedule sized for a
 2-core CPU, evaluates each stage on every split, animates the novel-pose motions, exports a
@@ -9,11 +9,24 @@ Re-running continues where a killed demo stopped: every step skips what is alrea
 from __future__ import annotations
 
 import json
+import os
 import platform
 import time
 from pathlib import Path
 
-from gavatar_cl.data import io
+import matplotlib
+import numpy as np
+
+from gavatar_cl.app.animate import animate_run
+from gavatar_cl.app.evaluate import main_eval
+from gavatar_cl.app.export import export_run
+from gavatar_cl.app.train import train_stages
+from gavatar_cl.avatar.model import AvatarConfig
+from gavatar_cl.data import io, load_subject
+from gavatar_cl.data.synth import SynthConfig, generate
+from gavatar_cl.runs import checkpoint_path, history_path, read_checkpoint, read_config
+from gavatar_cl.train.stage1 import TrainConfig
+from gavatar_cl.train.stage2 import Stage2Config
 
 #: The demo's model and schedule, chosen by the measurements in the README (quality per
 #: minute on 2 cores): 256 px renders of the 512 px subject, UV 128 (10k Gaussians), a
@@ -34,10 +47,6 @@ _MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth
 def _configs(sched: dict, backend: str, lpips: str | None):
     """(TrainConfig, AvatarConfig, Stage2Config) of a schedule; the rest at their defaults
     (motion refinement decided by the data)."""
-    from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.train.stage1 import TrainConfig
-    from gavatar_cl.train.stage2 import Stage2Config
-
     return (TrainConfig(epochs=sched["epochs"], backend=backend,
                         image_size=sched["image_size"], lpips_weights=lpips),
             AvatarConfig(**{k: sched[k] for k in _MODEL_KEYS}),
@@ -45,8 +54,6 @@ def _configs(sched: dict, backend: str, lpips: str | None):
 
 
 def _stage_seconds(run: Path, stage: int) -> float | None:
-    from gavatar_cl.train.runs import history_path
-
     p = history_path(run, stage)
     if not p.is_file():
         return None
@@ -57,14 +64,6 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
              quick: bool = False, lpips_weights: str | None = None,
              data: str | Path | None = None) -> dict:
     """Run (or continue) the demo in ``workdir``; returns the report dict."""
-    from gavatar_cl.animate import animate_run
-    from gavatar_cl.data import load_subject
-    from gavatar_cl.data.synth import SynthConfig, generate
-    from gavatar_cl.eval.metrics import main_eval
-    from gavatar_cl.export.avatar import export_run
-    from gavatar_cl.train.pipeline import train_stages
-    from gavatar_cl.train.runs import checkpoint_path, read_checkpoint, read_config
-
     work = Path(workdir)
     work.mkdir(parents=True, exist_ok=True)
     sched = QUICK if quick else DEMO
@@ -145,20 +144,15 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
 
 
 def _cpus() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def _plot(run: Path, path: Path) -> None:
     """Train PSNR against training time for both stages, test PSNR per stage as points."""
-
-    import matplotlib
+    # pyplot only here, after choosing the file-only Agg backend: imported earlier it would
+    # pick an interactive backend for every ``gavatar`` command.
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gavatar_cl.train.runs import history_path
 
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     t0 = 0.0
@@ -227,35 +221,4 @@ def _markdown(r: dict, run: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="the main job: synthesise, train, evaluate, animate",
-                       description="Synthesise the default subject (if absent), train both "
-                       "stages, evaluate each on every split, animate, export a PLY and "
-                       "write WORKDIR/run/report.md. Re-running continues a stopped demo.")
-    p.add_argument("--workdir", default="gavatar_demo", help="where the subject and run go")
-    p.add_argument("--data", default=None, help="use this subject folder instead")
-    p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
-    p.add_argument("--lpips-weights", default=None, help="local LPIPS weights (optional)")
-    p.add_argument("--quick", action="store_true",
-                   help="a toy subject and schedule (a minute): checks the pipeline only")
-
-
-def main_demo(args) -> int:
-    from gavatar_cl.animate import MotionError
-    from gavatar_cl.data.dataset import DatasetError
-    from gavatar_cl.train import TrainingError
-
-    try:
-        r = run_demo(args.workdir, backend=args.backend, quick=args.quick,
-                     lpips_weights=args.lpips_weights, data=args.data)
-    except (TrainingError, DatasetError, MotionError) as exc:
-        print(f"gavatar demo: {exc}", flush=True)
-        return 1
-    m = r["metrics"]
-    for s in ("1", "2"):
-        print(f"stage {s}: " + ", ".join(f"{k} {v['psnr']:.2f} dB" for k, v in m[s].items()))
-    print(f"total {r['steps_seconds']['total'] / 60:.1f} min")
-    return 0
-
-
-__all__ = ["DEMO", "QUICK", "add_parser", "main_demo", "run_demo"]
+__all__ = ["DEMO", "QUICK", "run_demo"]

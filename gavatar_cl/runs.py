@@ -1,5 +1,8 @@
 """Run folders: configuration, checkpoints, logs, and loading a trained avatar.
 
+Below the jobs that use a run (training, evaluation, animation, export); above the data
+and the avatar model.
+
 A run folder holds::
 
     config.json            data folder, image size, backend, model and per-stage options
@@ -31,8 +34,11 @@ from gavatar_cl.data import io, load_subject
 FORMAT = "gavatar-run-v1"
 
 
-class TrainingError(RuntimeError):
-    """Training or loading cannot go on (NaN loss, bad checkpoint); the message says why."""
+class RunError(RuntimeError):
+    """A run folder cannot be used for what was asked: not a run, no or a corrupt
+    checkpoint, one made for another body or configuration, a missing between-stage export,
+    a stage not yet finished. Raised by training, evaluation, animation and export alike;
+    training's own failures are the subclass :class:`gavatar_cl.train.TrainingError`."""
 
 
 def checkpoint_path(run: str | os.PathLike, stage: int) -> Path:
@@ -48,7 +54,7 @@ def read_config(run: str | os.PathLike) -> dict:
     try:
         return json.loads((run / "config.json").read_text())
     except (OSError, ValueError) as exc:
-        raise TrainingError(f"{run}: not a training run (config.json: {exc})") from None
+        raise RunError(f"{run}: not a training run (config.json: {exc})") from None
 
 
 def scaled_intrinsics(split, size: int) -> torch.Tensor:
@@ -75,8 +81,8 @@ def split_tensors(split, size: int, num_joints: int):
         ext = ext[0]  # a static camera
     pose = torch.as_tensor(split.body_pose, dtype=torch.float32).reshape(len(split), -1, 3)
     if pose.shape[1] != num_joints:
-        raise TrainingError(f"{split.folder}: poses have {pose.shape[1]} joints, the body "
-                            f"model has {num_joints}")
+        raise RunError(f"{split.folder}: poses have {pose.shape[1]} joints, the body "
+                       f"model has {num_joints}")
     trans = torch.as_tensor(split.trans, dtype=torch.float32)
     return images, K, ext, pose, trans
 
@@ -102,21 +108,21 @@ def read_checkpoint(path: Path, model: AvatarModel | None = None, stage: int | N
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
-        raise TrainingError(f"{path}: no checkpoint") from None
+        raise RunError(f"{path}: no checkpoint") from None
     except Exception as exc:  # a truncated or foreign file
-        raise TrainingError(f"{path}: corrupt or unreadable checkpoint ({exc})") from None
+        raise RunError(f"{path}: corrupt or unreadable checkpoint ({exc})") from None
     if not isinstance(ck, dict) or ck.get("format") != FORMAT:
-        raise TrainingError(f"{path}: not a {FORMAT} checkpoint")
+        raise RunError(f"{path}: not a {FORMAT} checkpoint")
     if stage is not None and ck.get("stage") != stage:
-        raise TrainingError(f"{path}: a stage-{ck.get('stage')} checkpoint, expected stage {stage}")
+        raise RunError(f"{path}: a stage-{ck.get('stage')} checkpoint, expected stage {stage}")
     if model is not None:
         if ck["body"] != model.body.name or ck["num_gaussians"] != model.num_gaussians:
-            raise TrainingError(f"{path}: made for body {ck['body']!r} with "
-                                f"{ck['num_gaussians']} Gaussians; this data and configuration "
-                                f"give {model.body.name!r} with {model.num_gaussians}")
+            raise RunError(f"{path}: made for body {ck['body']!r} with "
+                           f"{ck['num_gaussians']} Gaussians; this data and configuration "
+                           f"give {model.body.name!r} with {model.num_gaussians}")
         if ck.get("model_config") != model_config_dict(model.config):
-            raise TrainingError(f"{path}: made with model options {ck.get('model_config')}, "
-                                f"not {model_config_dict(model.config)}")
+            raise RunError(f"{path}: made with model options {ck.get('model_config')}, "
+                           f"not {model_config_dict(model.config)}")
     return ck
 
 
@@ -151,7 +157,7 @@ def load_run(run: str | os.PathLike, data: str | os.PathLike | None = None,
     if stage is None:
         stage = latest_stage(run)
         if stage is None:
-            raise TrainingError(f"{run}: no checkpoint (stage1.pt or stage2.pt)")
+            raise RunError(f"{run}: no checkpoint (stage1.pt or stage2.pt)")
     subject = load_subject(data or cfg["data"])
     model = build_model(subject, AvatarConfig(**cfg["model"]))
     ck = read_checkpoint(checkpoint_path(run, stage), model, stage)

@@ -1,12 +1,12 @@
-"""Both stages in order: stage 1, the between-stage export and stage 2, resuming a run
-where it stopped and skipping a stage that is already finished."""
+"""``gavatar train``'s job: both stages in order (stage 1, the between-stage export and
+stage 2), resuming a run where it stopped and skipping a stage that is already finished."""
 
 from __future__ import annotations
 
 import os
 
+from gavatar_cl import runs
 from gavatar_cl.avatar.model import AvatarConfig
-from gavatar_cl.train import runs
 from gavatar_cl.train.stage1 import TrainConfig, train_stage1
 from gavatar_cl.train.stage2 import Stage2Config, train_stage2
 
