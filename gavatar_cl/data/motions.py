@@ -318,7 +318,7 @@ def _named(name: str, body: BodyModel, n_frames, floor, static_frames):
     # float32 like the stored truth of the synthetic splits; ground in the body's dtype.
     pose32 = torch.as_tensor(pose, dtype=torch.float32)
     trans, _ = ground(body, pose32.to(body.dtype),
-                              rest_floor(body) if floor is None else float(floor))
+                      rest_floor(body) if floor is None else float(floor))
     return pose32.contiguous(), trans.float().contiguous()
 
 
