@@ -1,4 +1,11 @@
-"""What every benchmark shares: the environment line, medians, atomic JSON output."""
+"""What every benchmark shares: the checkout on ``sys.path``, the environment line, the
+rasterizer's stages by backend, one timer, one worker spawner and atomic JSON output.
+
+Each script runs as ``python bench/X.py`` (Python puts bench/ on ``sys.path``, so
+``import common`` works) and imports this module before any of the package: it puts this
+checkout's root first on ``sys.path``, so the benchmarks measure the code beside them
+without installing it.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +14,37 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
-import tempfile
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from types import SimpleNamespace
 
-import torch
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
-RESULTS = Path(__file__).resolve().parent / "results"
+import torch  # noqa: E402
 
+from gavatar_cl import rendering  # noqa: E402
+from gavatar_cl.cl import get_runtime  # noqa: E402
+from gavatar_cl.data import io  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results"
+
+
+def stages(backend: str) -> SimpleNamespace:
+    """The rasterizer's stages of ``backend`` ("opencl" or "torch"): ``project``,
+    ``bin_gaussians`` and ``blend``, called one by one to time each."""
+    project, bin_gaussians, blend = rendering._stages(backend)
+    return SimpleNamespace(project=project, bin_gaussians=bin_gaussians, blend=blend)
+
+
+# --- environment, paths, command line ---------------------------------------------------
 
 def environment() -> dict:
     """Device, library versions and date, printed and stored with every result."""
-    from gavatar_cl.cl import get_runtime
-
     try:
         device = get_runtime().name
     except RuntimeError as exc:  # no OpenCL: the torch backend still runs
@@ -36,29 +61,89 @@ def print_environment(env: dict) -> None:
           f"{env['cpu_count']} CPUs, {env['date']}")
 
 
-def median(xs) -> float:
+def results_path(name: str, quick: bool) -> Path:
+    """bench/results/NAME.json, or NAME_quick.json: a quick run never overwrites the real
+    results."""
+    return RESULTS / f"{name}{'_quick' if quick else ''}.json"
+
+
+def command(script: str, argv: list[str] | None) -> str:
+    """The command line that made a result, as stored in its JSON and shown in the README."""
+    return " ".join(["python", f"bench/{script}"] + (argv if argv is not None else sys.argv[1:]))
+
+
+# --- timing -----------------------------------------------------------------------------
+
+def median(xs: Iterable[float]) -> float:
     return float(statistics.median(xs))
 
 
+def medians_ms(samples: dict[str, list[float]]) -> dict[str, float]:
+    """{name: median in milliseconds} of {name: [seconds...]} (empty lists left out)."""
+    return {k: 1e3 * median(v) for k, v in samples.items() if v}
+
+
+def append(samples: dict[str, list[float]], values: dict[str, float]) -> None:
+    """Add one measurement of each named value to ``samples``."""
+    for k, v in values.items():
+        samples.setdefault(k, []).append(v)
+
+
+def time_calls(fns: dict[str, Callable[[], object]], repeat: int, warmup: int = 1,
+               seconds: Callable[[object], float] | None = None) -> tuple[dict, dict]:
+    """Seconds per call of each ``fns[name]()``: ``warmup`` untimed rounds (they build
+    kernels, warm caches), then ``repeat`` rounds that call every function once in turn.
+    Interleaving spreads the machine's slow spells (shared host, frequency changes) over
+    all contenders instead of one of them. ``seconds(result)``, if given, measures a call
+    instead of the wall clock (e.g. an OpenCL event's profiling times).
+    Returns ({name: [seconds...]}, {name: its last result})."""
+    out: dict[str, object] = {}
+    for _ in range(warmup):
+        for name, fn in fns.items():
+            out[name] = fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            out[name] = fn()
+            dt = time.perf_counter() - t0
+            times[name].append(dt if seconds is None else seconds(out[name]))
+    return times, out
+
+
+# --- workers in their own processes -----------------------------------------------------
+
+class WorkerError(RuntimeError):
+    """A worker process exited non-zero (a negative code is the signal that killed it:
+    -9 is usually the kernel's out-of-memory killer)."""
+
+    def __init__(self, what: str, returncode: int, stderr: str):
+        self.returncode = returncode
+        self.last_line = (stderr.strip().splitlines() or ["(no output)"])[-1][-500:]
+        super().__init__(f"worker {what} failed (exit {returncode}):\n{stderr[-4000:]}")
+
+
+def spawn(script: str, what: str, **spec) -> dict:
+    """Run ``python SCRIPT --worker SPEC`` in a fresh process (its own peak memory, its own
+    OpenCL context) and return the dict it printed last (see ``serve``); ``spec`` is
+    passed as JSON. Raises WorkerError naming ``what`` if it fails."""
+    cmd = [sys.executable, script, "--worker", json.dumps(spec)]
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise WorkerError(what, out.returncode, out.stderr)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def serve(spec: str, worker: Callable[..., dict]) -> int:
+    """The worker side of ``spawn``: ``worker(**spec)``'s dict printed as the last line."""
+    print(json.dumps(worker(**json.loads(spec))))
+    return 0
+
+
+# --- output -----------------------------------------------------------------------------
+
 def write_json(path: str | Path, data: dict) -> Path:
-    """Write ``data`` to ``path`` atomically (temp file + rename): a crash leaves no half file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
-
-
-def ensure_importable() -> None:
-    """Let ``python bench/x.py`` run from a source checkout without installing."""
-    try:
-        import gavatar_cl  # noqa: F401
-    except ImportError:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    """Write ``data`` to ``path`` atomically (the package's temp file + rename), keys in the
+    order the benchmark made them (the README's rows follow it)."""
+    io.write_bytes(path, (json.dumps(data, indent=2) + "\n").encode())
+    return Path(path)

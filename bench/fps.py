@@ -28,30 +28,38 @@ and blend, medians over ``--frames`` frames after ``--warmup`` (the torch refere
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import math
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+import torch
+from avatars import CACHE, animation_setup, short_run, small_subject
+from common import (
+    append,
+    command,
+    environment,
+    median,
+    medians_ms,
+    print_environment,
+    results_path,
+    serve,
+    spawn,
+    stages,
+    time_calls,
+    write_json,
+)
+from scenes import avatar_scene, general_scene
+from tables import FPS, FPS_AVATAR
 
-ensure_importable()
-
-import torch  # noqa: E402
-from scenes import avatar_scene, general_scene  # noqa: E402
+from gavatar_cl.camera import settings_from_K
+from gavatar_cl.cl import record
 
 PAPER_FPS = 35.0
 SCENES = {"avatar": avatar_scene, "general": general_scene}
 BACKENDS = ("opencl", "torch")
-
-
-def _stages(backend):
-    from gavatar_cl.rendering import _stages as stages
-    return stages(backend)
 
 
 def _inputs(scene, dtype, requires_grad):
@@ -66,17 +74,17 @@ def _inputs(scene, dtype, requires_grad):
 
 
 def _run_once(backend, scene, settings, backward, times):
-    project, bin_gaussians, blend = _stages(backend)
+    st = stages(backend)
     t0 = time.perf_counter()
-    m2d, con, depth, radii, tiles, rgb = project(
+    m2d, con, depth, radii, tiles, rgb = st.project(
         scene["means3D"], scene["scales"], scene["rotations"], scene["cov3D_precomp"],
         scene["shs"], settings)
     t1 = time.perf_counter()
-    binning = bin_gaussians(m2d.detach(), radii, depth, tiles, settings)
+    binning = st.bin_gaussians(m2d.detach(), radii, depth, tiles, settings)
     t2 = time.perf_counter()
     colors = rgb if scene["shs"] is not None else scene["colors_precomp"]
     op = scene["opacities"].reshape(-1) if scene["opacities"] is not None else None
-    img, T, _ = blend(m2d, con, op, colors, settings.bg.to(img_dtype(scene)), binning, settings)
+    img, T, _ = st.blend(m2d, con, op, colors, settings.bg.to(img_dtype(scene)), binning, settings)
     t3 = time.perf_counter()
     times["project"].append(t1 - t0)
     times["bin+sort"].append(t2 - t1)
@@ -93,10 +101,13 @@ def img_dtype(scene):
     return scene["means3D"].dtype
 
 
+def _work(kind: str, **spec) -> dict:
+    """A worker process's job: one (scene, backend) or one backend's avatar animation."""
+    return (worker if kind == "scene" else avatar_worker)(**spec)
+
+
 def worker(scene_name: str, backend: str, size: int, n: int, repeat: int) -> dict:
     """One (scene, backend) measurement; runs in its own process."""
-    from gavatar_cl.cl import record
-
     scene = SCENES[scene_name](n=n, size=size)
     settings = scene.pop("settings")
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -111,12 +122,11 @@ def worker(scene_name: str, backend: str, size: int, n: int, repeat: int) -> dic
             with record() as rec:
                 img, m = _run_once(backend, sc, settings, backward, t)
             if i:
-                for k, v in rec.totals().items():
-                    kernel.setdefault(k, []).append(v)
+                append(kernel, rec.totals())
         res[mode] = {
             "fps": 1.0 / median(times["total"]),
-            "ms": {k: 1e3 * median(v) for k, v in times.items() if v},
-            "kernel_ms": {k: 1e3 * median(v) for k, v in kernel.items()},
+            "ms": medians_ms(times),
+            "kernel_ms": medians_ms(kernel),
             "runs": reps,
         }
     res["num_intersections"] = m
@@ -136,24 +146,15 @@ def worker(scene_name: str, backend: str, size: int, n: int, repeat: int) -> dic
 def _binning_modes(scene, settings, repeat) -> dict:
     """bin+sort wall time with Brush-style depth-first 32-bit keys against graphdeco's 64-bit
     tile|depth keys, interleaved so the machine's noise hits both alike."""
-    import dataclasses
-
-    from gavatar_cl.ops.bin import bin_gaussians
-    from gavatar_cl.ops.project import project
-
+    st = stages("opencl")
     sc = _inputs(scene, torch.float32, False)
-    m2d, _, depth, radii, tiles, _ = project(sc["means3D"], sc["scales"], sc["rotations"],
-                                             sc["cov3D_precomp"], sc["shs"], settings)
+    m2d, _, depth, radii, tiles, _ = st.project(sc["means3D"], sc["scales"], sc["rotations"],
+                                                sc["cov3D_precomp"], sc["shs"], settings)
     modes = {mode: dataclasses.replace(settings, sort_mode=mode)
              for mode in ("depth_first", "key64")}
-    times = {mode: [] for mode in modes}
-    for i in range(repeat + 1):
-        for mode, s in modes.items():
-            t0 = time.perf_counter()
-            bin_gaussians(m2d, radii, depth, tiles, s)
-            if i:
-                times[mode].append(time.perf_counter() - t0)
-    return {mode: 1e3 * median(v) for mode, v in times.items()}
+    fns = {mode: lambda s=s: st.bin_gaussians(m2d, radii, depth, tiles, s)
+           for mode, s in modes.items()}
+    return medians_ms(time_calls(fns, repeat)[0])
 
 
 def _reference_image(scene, settings):
@@ -171,29 +172,26 @@ AVATAR_MOTION = "walk"
 BREAKDOWN = ("network", "skinning", "project", "bin", "sort", "blend")
 
 
-def _avatar_frame(model, stages, pose, trans, K, E, size, backend, bg, cached):
+def _avatar_frame(model, st, pose, trans, K, E, size, backend, bg, cached):
     """One animation frame, as AvatarModel.render does it, with each stage timed (wall
     time; every stage call synchronises). Returns (image [3, H, W], {stage: seconds},
     (tile-Gaussian intersections, the decoded attributes))."""
-    from gavatar_cl.camera import settings_from_K
-
-    project, bin_gaussians, blend = stages
     tm: dict = {}
     t0 = time.perf_counter()
     p = model.posed(pose, trans, backend=backend, decoded=cached, timings=tm)
     t1 = time.perf_counter()
     dec = p.decoded
-    st = settings_from_K(E, K, size, size, bg=bg,
+    rs = settings_from_K(E, K, size, size, bg=bg,
                          fixed_opacity=None if dec.opacities is not None else 1.0)
     scales = dec.scales[0]
     rot = None if p.rotations is None or scales.shape[1] == 1 else p.rotations[0]
-    m2d, con, depth, radii, tiles, _ = project(p.means[0].contiguous(), scales, rot, None,
-                                               None, st)
+    m2d, con, depth, radii, tiles, _ = st.project(p.means[0].contiguous(), scales, rot, None,
+                                                  None, rs)
     t2 = time.perf_counter()
-    binning = bin_gaussians(m2d.detach(), radii, depth, tiles, st)
+    binning = st.bin_gaussians(m2d.detach(), radii, depth, tiles, rs)
     t3 = time.perf_counter()
     op = None if dec.opacities is None else dec.opacities[0].reshape(-1)
-    img, _, _ = blend(m2d, con, op, dec.colors[0], st.bg.to(m2d.dtype), binning, st)
+    img, _, _ = st.blend(m2d, con, op, dec.colors[0], rs.bg.to(m2d.dtype), binning, rs)
     t4 = time.perf_counter()
     return img, {"network": tm["network"], "skinning": tm["skinning"], "project": t2 - t1,
                  "bin+sort": t3 - t2, "blend": t4 - t3, "total": t4 - t0}, \
@@ -203,23 +201,15 @@ def _avatar_frame(model, stages, pose, trans, K, E, size, backend, bg, cached):
 def avatar_worker(run: str, backend: str, sizes: list[int], frames: dict, warmup: int) -> dict:
     """Both stages of a trained run through a motion, at each size, on one backend; runs in
     its own process. ``frames``: {size: frames measured} (after ``warmup`` frames)."""
-    from gavatar_cl.animate.motion import load_motion
-    from gavatar_cl.animate.render import subject_camera
-    from gavatar_cl.cl import record
-    from gavatar_cl.train import load_run
-
     out = []
+    st = stages(backend)
     for stage in (1, 2):
-        model, cfg, subject = load_run(run, stage=stage)
-        bg = tuple(c / 255 for c in subject.metadata.get("background", (255, 255, 255)))
-        stages = _stages(backend)
+        anim = animation_setup(run, stage)
+        model, bg = anim.model, anim.bg
         for size in sizes:
-            n = frames[size]
-            pose, trans = load_motion(AVATAR_MOTION, model.body, n + warmup,
-                                      floor=subject.metadata.get("floor_height"))
-            K, E = subject_camera(subject, size)
-            times: dict = {k: [] for k in ("network", "skinning", "project", "bin+sort",
-                                           "blend", "total")}
+            n = frames[str(size)]  # the spec came as JSON: string keys
+            pose, trans, K, E = anim.frames(AVATAR_MOTION, n + warmup, size)
+            times: dict = {}
             kernel: dict = {}
             with torch.no_grad():
                 t0 = time.perf_counter()
@@ -227,19 +217,16 @@ def avatar_worker(run: str, backend: str, sizes: list[int], frames: dict, warmup
                 decode_once = time.perf_counter() - t0
                 for i in range(n + warmup):  # the first frames build kernels, warm caches
                     with record() as rec:
-                        img, t, (m, dec) = _avatar_frame(model, stages, pose[i:i + 1],
+                        img, t, (m, dec) = _avatar_frame(model, st, pose[i:i + 1],
                                                          trans[i:i + 1], K, E, size, backend,
                                                          bg, cached)
                     if i >= warmup:
-                        for k, v in t.items():
-                            times[k].append(v)
-                        for k, v in rec.totals().items():
-                            kernel.setdefault(k, []).append(v)
+                        append(times, t)
+                        append(kernel, rec.totals())
                 # the staged frame is AvatarModel.render's frame: check on the last pose
                 ref = model.render(None, K, E, size, size, pose=pose[-1:], trans=trans[-1:],
                                    backend=backend, bg=bg, decoded=cached).images[0]
-            ms = {k: 1e3 * median(v) for k, v in times.items()}
-            kms = {k: 1e3 * median(v) for k, v in kernel.items()}
+            ms, kms = medians_ms(times), medians_ms(kernel)
             # bin+sort splits into the sort kernels (profiling events) and the rest; the
             # torch reference has no events: its sort stays inside "bin"
             sort = kms.get("sort")
@@ -259,37 +246,6 @@ def avatar_worker(run: str, backend: str, sizes: list[int], frames: dict, warmup
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def _spawn(scene, backend, args) -> dict:
-    cmd = [sys.executable, __file__, "--worker", scene, backend, "--size", str(args.size),
-           "--n", str(args.n), "--repeat", str(args.repeat)]
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"worker {scene}/{backend} failed:\n{out.stderr[-4000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _table(results: list[dict]) -> str:
-    rows = [f"{'scene':8} {'backend':7} {'fwd FPS':>8} {'f+b FPS':>8} {'project':>8} "
-            f"{'bin+sort':>8} {'(sort)':>7} {'blend':>8} {'backward':>9} {'peak MB':>8} "
-            f"{'PSNR dB':>8} {'max abs':>9}"]
-    for r in results:
-        f, fb = r["forward"], r["forward_backward"]
-        e = r["error_vs_float64_reference"]
-        rows.append(
-            f"{r['scene']:8} {r['backend']:7} {f['fps']:8.2f} {fb['fps']:8.2f} "
-            f"{f['ms']['project']:8.1f} {f['ms']['bin+sort']:8.1f} {sort_ms(r):>7} "
-            f"{f['ms']['blend']:8.1f} {fb['ms']['backward']:9.1f} {r['peak_rss_mb']:8.0f} "
-            f"{e['psnr_db']:8.1f} {e['max_abs']:9.2e}")
-    return "\n".join(rows) + "\n(ms, wall time per stage; (sort): the sort kernels' share of " \
-        "bin+sort, from OpenCL profiling events)"
-
-
-def sort_ms(r: dict) -> str:
-    """The sort kernels' time inside bin+sort (OpenCL only: profiling events)."""
-    k = r["forward"].get("kernel_ms", {})
-    return f"{k['sort']:.1f}" if "sort" in k else "-"
-
-
 def _avatar_frames(args, backend: str) -> dict:
     """Frames measured per size: the torch reference is slow, so it gets fewer."""
     if backend == "opencl":
@@ -302,8 +258,6 @@ def _avatar_run(args) -> tuple[str, dict]:
     """(run folder, where it came from): ``--run``, or a short run built here."""
     if args.run:
         return args.run, {"source": "given run", "run": str(Path(args.run).resolve())}
-    from scenes import CACHE, short_run, small_subject
-
     t0 = time.perf_counter()
     size, n_train = (64, 4) if args.quick else (128, 8)
     data = small_subject(size, n_train, 2)
@@ -323,35 +277,6 @@ def _avatar_run(args) -> tuple[str, dict]:
                  "num_intersections_last per row let one compare with a trained run).")}
 
 
-def _spawn_avatar(run: str, backend: str, args) -> dict:
-    spec = {"sizes": args.avatar_sizes, "frames": _avatar_frames(args, backend),
-            # torch builds no kernels: one frame warms it up
-            "warmup": args.warmup if backend == "opencl" else min(args.warmup, 1)}
-    cmd = [sys.executable, __file__, "--avatar-worker", run, backend, json.dumps(spec)]
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"avatar worker {backend} failed:\n{out.stderr[-4000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _avatar_table(rows: list[dict]) -> str:
-    head = (f"{'stage':5} {'backend':7} {'size':>5} {'FPS':>7} {'ms':>8} "
-            + " ".join(f"{k:>8}" for k in BREAKDOWN) + f" {'frames':>6} {'vs paper':>8}")
-    out = [head]
-    for r in rows:
-        b = r["breakdown_ms"]
-        cells = " ".join(f"{b[k]:8.1f}" if b[k] is not None else f"{'-':>8}"
-                         for k in BREAKDOWN)
-        out.append(f"{r['stage']:5} {r['backend']:7} {r['size']:5} {r['fps']:7.2f} "
-                   f"{r['ms_per_frame']:8.1f} {cells} {r['frames']:6} "
-                   f"{r['fps'] / PAPER_FPS:7.2f}x")
-    return "\n".join(out) + (
-        f"\n(ms per frame, wall time per stage, medians; paper: {PAPER_FPS:.0f} FPS on an RTX "
-        "3090. Stage 1 decodes once and reuses it, so its network is ~0; stage 2 runs the "
-        "pose encoder and decoder every frame. sort: the sort kernels' share of bin+sort "
-        "(OpenCL profiling events); the torch reference's sort is inside bin.)")
-
-
 def avatar_section(args) -> dict:
     run, info = _avatar_run(args)
     print(f"avatar animation: {info['source']} ({run})"
@@ -359,10 +284,17 @@ def avatar_section(args) -> dict:
     rows, rss = [], {}
     for backend in args.backends:
         print(f"  running avatar animation / {backend} ...", flush=True)
-        w = _spawn_avatar(run, backend, args)
+        w = spawn(__file__, f"avatar animation / {backend}", kind="avatar", run=run,
+                  backend=backend, sizes=args.avatar_sizes,
+                  frames=_avatar_frames(args, backend),
+                  # torch builds no kernels: one frame warms it up
+                  warmup=args.warmup if backend == "opencl" else min(args.warmup, 1))
         rows += w["results"]
         rss[backend] = w["peak_rss_mb"]
-    print(_avatar_table(rows))
+    a = {**info, "motion": AVATAR_MOTION, "sizes": args.avatar_sizes,
+         "warmup_frames": args.warmup, "paper_fps": PAPER_FPS,
+         "breakdown_keys": list(BREAKDOWN), "results": rows}
+    print(FPS_AVATAR.text(a))
     for r in rows:
         if r["backend"] != "opencl" and any(x["frames"] > r["frames"] for x in rows):
             print(f"  note: {r['backend']} at {r['size']}: {r['frames']} frames measured "
@@ -377,10 +309,7 @@ def avatar_section(args) -> dict:
                 summary[f"stage{stage}_{size}"] = {"speedup_opencl_vs_torch": sp}
                 print(f"stage {stage} at {size}: OpenCL {by['opencl']['fps']:.1f} FPS, "
                       f"{sp:.1f}x the torch reference; paper {PAPER_FPS:.0f} FPS")
-    return {**info, "motion": AVATAR_MOTION, "sizes": args.avatar_sizes,
-            "warmup_frames": args.warmup, "paper_fps": PAPER_FPS,
-            "breakdown_keys": list(BREAKDOWN), "results": rows, "summary": summary,
-            "peak_rss_mb": rss,
+    return {**a, "summary": summary, "peak_rss_mb": rss,
             "method": "Each frame: AvatarModel.posed (stage 1 with the decode cached once, "
                       "stage 2 with pose map + pose encoder + decoder) then the rasterizer's "
                       "project, bin+sort and blend stages called one by one, as "
@@ -397,7 +326,8 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=100_000)
     p.add_argument("--repeat", type=int, default=11)
     p.add_argument("--quick", action="store_true", help="small scenes, few repeats")
-    p.add_argument("--json", default=str(RESULTS / "fps.json"))
+    p.add_argument("--json", default=None,
+                   help="default bench/results/fps.json, fps_quick.json with --quick")
     p.add_argument("--parts", nargs="+", default=["scenes", "avatar"],
                    choices=["scenes", "avatar"],
                    help="rasterizer scenes and/or the trained avatar's animation")
@@ -409,26 +339,14 @@ def main(argv=None) -> int:
                    help="avatar frames measured by the torch reference at <= 512 (half at "
                         "larger sizes)")
     p.add_argument("--warmup", type=int, default=2, help="avatar frames before measuring")
-    p.add_argument("--worker", nargs=2, metavar=("SCENE", "BACKEND"), help=argparse.SUPPRESS)
-    p.add_argument("--avatar-worker", nargs=3, metavar=("RUN", "BACKEND", "SPEC"),
-                   help=argparse.SUPPRESS)
+    p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.worker:
+        return serve(args.worker, _work)
     if args.quick:
         args.size, args.n, args.repeat = 128, 5000, 3
         args.avatar_sizes, args.frames, args.torch_frames, args.warmup = [256], 4, 2, 1
-        if args.json == str(RESULTS / "fps.json"):
-            args.json = str(RESULTS / "fps_quick.json")
-    if args.worker:
-        print(json.dumps(worker(args.worker[0], args.worker[1], args.size, args.n,
-                                args.repeat)))
-        return 0
-    if args.avatar_worker:
-        run, backend, spec = args.avatar_worker
-        spec = json.loads(spec)
-        print(json.dumps(avatar_worker(run, backend, spec["sizes"],
-                                       {int(k): v for k, v in spec["frames"].items()},
-                                       spec["warmup"])))
-        return 0
+    args.json = args.json or results_path("fps", args.quick)
     env = environment()
     print_environment(env)
     results = []
@@ -439,9 +357,11 @@ def main(argv=None) -> int:
     for scene in scenes:
         for backend in args.backends:
             print(f"  running {scene} / {backend} ...", flush=True)
-            results.append(_spawn(scene, backend, args))
+            results.append(spawn(__file__, f"{scene}/{backend}", kind="scene",
+                                 scene_name=scene, backend=backend, size=args.size, n=args.n,
+                                 repeat=args.repeat))
     if results:
-        print(_table(results))
+        print(FPS.text({"results": results}))
     summary = {}
     for scene in scenes:
         by = {r["backend"]: r for r in results if r["scene"] == scene}
@@ -461,9 +381,8 @@ def main(argv=None) -> int:
             b = by["opencl"]["binning_ms_by_sort_mode"]
             print(f"{scene}: bin+sort {b['depth_first']:.1f} ms with depth-first 32-bit keys, "
                   f"{b['key64']:.1f} ms with 64-bit tile|depth keys")
-    data = {"benchmark": "fps", "command": " ".join(
-        ["python", "bench/fps.py"] + (argv if argv is not None else sys.argv[1:])),
-        "environment": env, "paper_fps": PAPER_FPS, "results": results, "summary": summary}
+    data = {"benchmark": "fps", "command": command("fps.py", argv), "environment": env,
+            "paper_fps": PAPER_FPS, "results": results, "summary": summary}
     if "avatar" in args.parts:
         data["avatar_animation"] = avatar_section(args)
     out = write_json(args.json, data)

@@ -35,23 +35,26 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+import torch
+from avatars import CACHE, animation_setup, cached_subject
+from common import command, environment, median, print_environment, results_path, write_json
+from tables import PARETO
 
-ensure_importable()
+from gavatar_cl.avatar.model import AvatarConfig
+from gavatar_cl.data import io, load_subject
+from gavatar_cl.data.synth import SynthConfig
+from gavatar_cl.demo import DEMO, QUICK
+from gavatar_cl.eval.metrics import evaluate_run
+from gavatar_cl.train.loop import milestones
+from gavatar_cl.train.runs import history_path, read_config
+from gavatar_cl.train.stage1 import TrainConfig, train_stage1
 
-import torch  # noqa: E402
-from scenes import cached_subject  # noqa: E402
-
-CACHE = RESULTS / "cache"  # gitignored
 MOTION = "walk"
 MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip")
 
 
 def _base(quick: bool) -> dict:
     """The DEMO point (QUICK's toy with ``quick``): model options and render size."""
-    from gavatar_cl.demo import DEMO, QUICK
-
     s = QUICK if quick else DEMO
     return {"image_size": s["image_size"], **{k: s[k] for k in MODEL_KEYS},
             "anisotropic": False, "learn_opacity": False}
@@ -91,21 +94,12 @@ def variant(c: dict) -> str:
 
 def subject(quick: bool, cache: Path = CACHE) -> Path:
     """A reduced synthetic default subject, generated into ``cache`` (reused if present)."""
-    from gavatar_cl.data.synth import SynthConfig
-
     return cached_subject(SynthConfig(**(QUICK_SUBJECT if quick else SUBJECT)), cache,
                           "pareto_subject")
 
 
 def train(data: Path, run: Path, c: dict, args) -> dict:
     """Stage 1 of the DEMO schedule, stopped after ``args.iters`` iterations."""
-    from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.data import io
-    from gavatar_cl.demo import DEMO
-    from gavatar_cl.train.loop import milestones
-    from gavatar_cl.train.runs import history_path
-    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
-
     if run.exists():
         shutil.rmtree(run)
     mc = AvatarConfig(**{k: c[k] for k in MODEL_KEYS}, anisotropic=c["anisotropic"],
@@ -127,22 +121,15 @@ def train(data: Path, run: Path, c: dict, args) -> dict:
 
 
 def _animation_setup(run: Path, args) -> dict:
-    from gavatar_cl.animate.motion import load_motion
-    from gavatar_cl.animate.render import subject_camera
-    from gavatar_cl.train import load_run
-
-    model, cfg, subj = load_run(run, stage=1)
-    size = cfg["image_size"]
-    K, E = subject_camera(subj, size)
-    pose, trans = load_motion(MOTION, model.body, args.frames + args.warmup,
-                              floor=subj.metadata.get("floor_height"))
+    anim = animation_setup(run, 1)
+    model, size = anim.model, anim.cfg["image_size"]
+    pose, trans, K, E = anim.frames(MOTION, args.frames + args.warmup, size)
     t0 = time.perf_counter()
     cached = model.decode()  # stage 1: pose-independent, decoded once
     decode_s = time.perf_counter() - t0
     params = sum(p.numel() for p in model.network_parameters()) + model.features.numel()
     return {"model": model, "size": size, "K": K, "E": E, "pose": pose, "trans": trans,
-            "bg": tuple(v / 255 for v in subj.metadata.get("background", (255, 255, 255))),
-            "cached": cached, "decode_s": decode_s, "parameters": int(params)}
+            "bg": anim.bg, "cached": cached, "decode_s": decode_s, "parameters": int(params)}
 
 
 @torch.no_grad()
@@ -180,10 +167,6 @@ def animation_fps(runs: dict[str, Path], args) -> dict[str, dict]:
 
 
 def evaluate(run: Path, args) -> dict:
-    from gavatar_cl.data import load_subject
-    from gavatar_cl.eval.metrics import evaluate_run
-    from gavatar_cl.train.runs import read_config
-
     splits = load_subject(read_config(run)["data"], check_images=False).splits
     out = {}
     for split in ("test", "novel_pose"):
@@ -214,28 +197,6 @@ def fronts(rows: list[dict]) -> dict:
     }
 
 
-def _table(rows: list[dict], fr: dict) -> str:
-    head = (f"{'config':8} {'axis':10} {'UV':>4} {'img':>4} {'MLP':>7} {'ch':>3} "
-            f"{'variant':21} {'Gauss':>6} {'s/iter':>7} {'min':>6} {'budget s':>8} {'FPS':>7} "
-            f"{'test dB':>7} {'novel dB':>8} front")
-    out = [head]
-    for r in rows:
-        c = r["config"]
-        mark = ("F" if r["name"] in fr["fps_vs_test_psnr"] else "-") + \
-               ("T" if r["name"] in fr["train_time_vs_test_psnr"] else "-")
-        novel = f"{r['novel_pose_psnr']:8.2f}" if r["novel_pose_psnr"] is not None else \
-            f"{'-':>8}"
-        out.append(f"{r['name']:8} {r['axis']:10} {c['query_res']:4} {c['image_size']:4} "
-                   f"{c['mlp_depth']}x{c['mlp_width']:<5} {c['feat_channels']:3} "
-                   f"{variant(c):21} {r['num_gaussians']:6} {r['s_per_iter']:7.3f} "
-                   f"{r['s_per_iter_min']:6.3f} {r['budget_s']:8.1f} {r['fps']:7.2f} "
-                   f"{r['test_psnr']:7.2f} {novel} {mark}")
-    return "\n".join(out) + (
-        "\n(front: F on the FPS-vs-test-PSNR front, T on the training-time-vs-test-PSNR "
-        "front; s/iter: median, min: fastest iteration; budget s = median s/iter x "
-        "iterations; FPS: stage-1 animation at the render size, decode cached, median)")
-
-
 def plot(rows: list[dict], fr: dict, path: Path, title: str,
          base_label: str = "DEMO point") -> Path:
     """Both panels to a PNG, written atomically."""
@@ -244,8 +205,6 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
-
-    from gavatar_cl.data import io
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
     panels = [(axes[0], "fps", "animation FPS (stage 1, log)", fr["fps_vs_test_psnr"], 1),
@@ -319,7 +278,7 @@ def main(argv=None) -> int:
     args.frames = args.frames or (6 if q else 40)
     args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
     stem = "pareto_quick" if q else "pareto"
-    args.json = Path(args.json or RESULTS / f"{stem}.json")
+    args.json = Path(args.json or results_path("pareto", q))
     args.png = Path(args.png or args.json.with_suffix(".png"))
     work = Path(args.workdir or CACHE / f"{stem}_runs")
 
@@ -378,14 +337,14 @@ def main(argv=None) -> int:
         print(f"  note: few training frames: the learning rate steps x0.1 at iteration "
               f"{lr_step}, inside the budget")
     fr = fronts(rows)
-    print(_table(rows, fr))
+    print(PARETO.text({"results": rows, "fronts": fr}))
     for k, v in fr.items():
         print(f"Pareto front {k}: {', '.join(v)}")
     elapsed = time.perf_counter() - t_all
     title = (f"{'QUICK toy' if q else 'DEMO'} point and one-axis variations: stage 1, "
              f"{args.iters} iterations each ({env['opencl_device'].split(' (')[0]})")
     png = plot(rows, fr, args.png, title, "QUICK point" if q else "DEMO point")
-    cmd = " ".join(["python", "bench/pareto.py"] + (argv if argv is not None else sys.argv[1:]))
+    cmd = command("pareto.py", argv)
     data_out = {
         "benchmark": "pareto", "command": cmd, "environment": env, "data": source,
         "base_point": {"name": "QUICK" if q else "DEMO", **base},

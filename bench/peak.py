@@ -27,17 +27,27 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+import numpy as np
+import pyopencl as cl
+import torch
+from common import (
+    append,
+    command,
+    environment,
+    median,
+    medians_ms,
+    print_environment,
+    results_path,
+    stages,
+    time_calls,
+    write_json,
+)
+from scenes import avatar_scene
+from tables import PEAK
 
-ensure_importable()
-
-import numpy as np  # noqa: E402
-import pyopencl as cl  # noqa: E402
-import torch  # noqa: E402
-from scenes import avatar_scene  # noqa: E402
+from gavatar_cl.cl import bridge, get_runtime, record
+from gavatar_cl.ops.sort import _plan
 
 MB = 1 << 20
 
@@ -50,9 +60,8 @@ def _ev_s(ev) -> float:
 
 
 def _timed(launch, repeat: int) -> float:
-    """Median kernel seconds of ``repeat`` launches after one warm-up launch."""
-    _ev_s(launch())
-    return median([_ev_s(launch()) for _ in range(repeat)])
+    """Median kernel seconds (profiling events) of ``repeat`` launches after a warm-up one."""
+    return median(time_calls({"k": launch}, repeat, seconds=_ev_s)[0]["k"])
 
 
 def _local_sizes(rt, kernel, wanted=(16, 64, 256)) -> list[int]:
@@ -179,8 +188,6 @@ class _KernelNames:
     keeps stages only; this splits the blend and backward stages by kernel."""
 
     def __init__(self):
-        from gavatar_cl.cl import bridge
-
         self.events: list = []
         self._orig = bridge.Transfer.launch
         names = self
@@ -193,8 +200,6 @@ class _KernelNames:
         bridge.Transfer.launch = launch
 
     def close(self):
-        from gavatar_cl.cl import bridge
-
         bridge.Transfer.launch = self._orig
 
     def take(self) -> dict[str, float]:
@@ -207,42 +212,35 @@ class _KernelNames:
 
 
 def _render(scene, settings):
-    from gavatar_cl.rendering import _stages
-
-    project, bin_gaussians, blend = _stages("opencl")
+    st = stages("opencl")
     sc = {k: (v.clone().requires_grad_() if isinstance(v, torch.Tensor) else v)
           for k, v in scene.items()}
-    m2d, con, depth, radii, tiles, rgb = project(
+    m2d, con, depth, radii, tiles, rgb = st.project(
         sc["means3D"], sc["scales"], sc["rotations"], sc["cov3D_precomp"], sc["shs"], settings)
-    binning = bin_gaussians(m2d.detach(), radii, depth, tiles, settings)
+    binning = st.bin_gaussians(m2d.detach(), radii, depth, tiles, settings)
     colors = rgb if sc["shs"] is not None else sc["colors_precomp"]
     op = sc["opacities"].reshape(-1) if sc["opacities"] is not None else None
-    img, _, n_contrib = blend(m2d, con, op, colors, settings.bg.to(torch.float32), binning,
+    img, _, n_contrib = st.blend(m2d, con, op, colors, settings.bg.to(torch.float32), binning,
                               settings)
     (img * img).sum().backward()
     return tiles, binning, n_contrib
 
 
 def kernel_roofline(n: int, size: int, repeat: int, peak: dict) -> dict:
-    from gavatar_cl.cl import get_runtime, record
-    from gavatar_cl.ops.sort import _plan
-
     rt = get_runtime()
     scene = avatar_scene(n=n, size=size)
     settings = scene.pop("settings")
     names = _KernelNames()
     times: dict[str, list] = {}
-    stages: dict[str, list] = {}
+    stage_s: dict[str, list] = {}
     try:
         for i in range(repeat + 1):  # the first run builds kernels and warms the pool
             with record() as rec:
                 tiles, binning, n_contrib = _render(scene, settings)
             per = names.take()
             if i:
-                for k, v in per.items():
-                    times.setdefault(k, []).append(v)
-                for k, v in rec.totals().items():
-                    stages.setdefault(k, []).append(v)
+                append(times, per)
+                append(stage_s, rec.totals())
     finally:
         names.close()
     N = n
@@ -304,7 +302,7 @@ def kernel_roofline(n: int, size: int, repeat: int, peak: dict) -> dict:
                       "sort_passes": {"depth": pd, "tile": pt},
                       "tile_bits": settings.tile_bits},
             "sizes_doc": SIZES_DOC, "ridge_flops_per_byte": ridge,
-            "stage_ms": {k: 1e3 * median(v) for k, v in stages.items()},
+            "stage_ms": medians_ms(stage_s),
             "kernels": rows}
 
 
@@ -318,21 +316,8 @@ def _table(peak: dict, kr: dict) -> str:
              f"ridge point: {kr['ridge_flops_per_byte']:.1f} flop/byte",
              "", f"avatar scene, {kr['n']} Gaussians, {kr['size']}x{kr['size']}: "
              + ", ".join(f"{k}={v}" for k, v in kr["sizes"].items()
-                         if k in ("N", "V", "M", "P", "T", "Q")),
-             f"{'kernel':12} {'ms':>8} {'GFLOP/s':>9} {'GB/s':>7} {'flop/B':>7} {'bound':>8} "
-             f"{'%peakF':>7} {'%peakBW':>8} {'%roof':>6}"]
-    for name, r in kr["kernels"].items():
-        lines.append(f"{name:12} {r['ms']:8.2f} {r['gflops']:9.2f} {r['gbs']:7.2f} "
-                     f"{r['arithmetic_intensity']:7.2f} {r['bound']:>8} "
-                     f"{100 * r['fraction_of_peak_flops']:6.1f}% "
-                     f"{100 * r['fraction_of_peak_bw']:7.1f}% "
-                     f"{100 * r['fraction_of_roofline']:5.1f}%"
-                     + (" *" if r["fits_in_cache"] else ""))
-    lines.append("(flops and bytes are estimates from the problem sizes: see 'model' in the "
-                 "JSON; %roof: achieved GFLOP/s / min(peak, intensity x bandwidth); *: the "
-                 f"bytes fit in the device's {b['device_cache_mb']:.0f} MB cache, so more than "
-                 "the DRAM bandwidth is possible)")
-    return "\n".join(lines)
+                         if k in ("N", "V", "M", "P", "T", "Q"))]
+    return "\n".join(lines) + "\n" + PEAK.text(kr)
 
 
 def main(argv=None) -> int:
@@ -343,16 +328,14 @@ def main(argv=None) -> int:
     p.add_argument("--buffer-mb", type=int, default=None,
                    help="bandwidth buffer size (default: max(256, 2 x device cache) MB)")
     p.add_argument("--quick", action="store_true", help="small buffer and scene, few repeats")
-    p.add_argument("--json", default=str(RESULTS / "peak.json"))
+    p.add_argument("--json", default=None,
+                   help="default bench/results/peak.json, peak_quick.json with --quick")
     args = p.parse_args(argv)
     target_s = 0.05
     if args.quick:
         args.n, args.repeat, target_s = 20_000, 3, 0.02
         args.buffer_mb = args.buffer_mb or 256
-        if args.json == str(RESULTS / "peak.json"):
-            args.json = str(RESULTS / "peak_quick.json")
-    from gavatar_cl.cl import get_runtime
-
+    args.json = args.json or results_path("peak", args.quick)
     env = environment()
     print_environment(env)
     rt = get_runtime()
@@ -362,10 +345,8 @@ def main(argv=None) -> int:
     kr = kernel_roofline(args.n, args.size, args.repeat, peak)
     print(_table(peak, kr))
     out = write_json(args.json, {
-        "benchmark": "peak", "command": " ".join(
-            ["python", "bench/peak.py"] + (argv if argv is not None else sys.argv[1:])),
-        "environment": env, "peak": peak, "roofline": kr,
-        "wall_s": time.perf_counter() - t0})
+        "benchmark": "peak", "command": command("peak.py", argv), "environment": env,
+        "peak": peak, "roofline": kr, "wall_s": time.perf_counter() - t0})
     print(f"wrote {out}")
     return 0
 

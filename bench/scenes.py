@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
+import common  # noqa: F401  (first: this checkout on sys.path)
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from gavatar_cl.camera import fov_K, look_at, settings_from_K  # noqa: E402
+from gavatar_cl.camera import fov_K, look_at, settings_from_K
 
 # (centre, radii) of ellipsoids approximating a 1.7 m person in an A-pose, metres, y up
 _BODY = [
@@ -68,66 +65,3 @@ def general_scene(n: int = 100_000, size: int = 512, seed: int = 0):
                                sh_degree=3)
     return {"means3D": means, "scales": scales, "rotations": quats, "opacities": opac,
             "colors_precomp": None, "shs": shs, "cov3D_precomp": None, "settings": settings}
-
-
-# --- Trained-avatar scenes (bench/fps.py's avatar animation, bench/train_time.py) ---------
-
-CACHE = Path(__file__).resolve().parent / "results" / "cache"  # gitignored
-
-
-def demo_model_config(quick: bool = False):
-    """The DEMO model options of gavatar_cl/demo.py (QUICK's toy with ``quick``)."""
-    from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.demo import DEMO, QUICK
-
-    s = QUICK if quick else DEMO
-    return AvatarConfig(**{k: s[k] for k in ("query_res", "feat_channels", "feat_res",
-                                             "mlp_width", "mlp_depth", "mlp_skip",
-                                             "encoder_width")})
-
-
-def cached_subject(cfg, cache: Path = CACHE, prefix: str = "subject") -> Path:
-    """The synthetic subject of ``cfg`` (a gavatar_cl.data.synth.SynthConfig), generated
-    once into ``cache`` under a name keyed by its options, and reused."""
-    import hashlib
-    import json
-    import shutil
-
-    from gavatar_cl.data.synth import SynthError, generate
-
-    key = hashlib.sha1(json.dumps(cfg.to_json(), sort_keys=True).encode()).hexdigest()[:10]
-    out = cache / f"{prefix}_{cfg.size}px_{cfg.n_train}f_{key}"
-    try:
-        generate(out, cfg, progress=False)
-    except SynthError:  # made by another version of the generator: make it again
-        shutil.rmtree(out)
-        generate(out, cfg, progress=False)
-    return out
-
-
-def small_subject(size: int, n_train: int, n_test: int, cache: Path = CACHE) -> Path:
-    """A small synthetic default subject, cached: one sample per pixel, no novel splits."""
-    from gavatar_cl.data.synth import SynthConfig
-
-    return cached_subject(SynthConfig(size=size, n_train=n_train, n_test=n_test,
-                                      n_novel_pose=0, n_novel_view=0, supersample=1,
-                                      texture_size=min(1024, 2 * size)), cache)
-
-
-def short_run(out: Path, data: Path, *, image_size: int, quick: bool = False,
-              backend: str = "opencl", stage1_epochs: int = 1, stage2_epochs: int = 1) -> dict:
-    """Train a short run (DEMO model options, a few epochs of stage 1 then of stage 2) into
-    the fresh folder ``out``; returns both stages' summaries. Its quality is poor: it is for
-    timing (speed does not depend on how well the avatar is trained)."""
-    import shutil
-
-    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
-    from gavatar_cl.train.stage2 import Stage2Config, train_stage2
-
-    if out.exists():
-        shutil.rmtree(out)
-    s1 = train_stage1(data, out, TrainConfig(epochs=stage1_epochs, image_size=image_size,
-                                             backend=backend, ckpt_every=0),
-                      demo_model_config(quick), progress=False)
-    s2 = train_stage2(out, Stage2Config(epochs=stage2_epochs, ckpt_every=0), progress=False)
-    return {"stage1": s1, "stage2": s2}

@@ -14,22 +14,14 @@ from __future__ import annotations
 
 import argparse
 import platform
-import statistics
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import torch
+from common import environment, median, print_environment, results_path, time_calls, write_json
+from tables import SKIN
 
-import torch  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_json  # noqa: E402
-
-from gavatar_cl.cl.device import get_runtime  # noqa: E402
-from gavatar_cl.ops.lbs import lbs  # noqa: E402
+from gavatar_cl.ops.lbs import lbs
 
 
 def make_problem(n: int, k: int, b: int, j: int, seed: int = 0, dtype=torch.float32):
@@ -70,17 +62,6 @@ def run_once(backend, problem, with_rot, grad_out, backward: bool):
     return outs, ()
 
 
-def timed(fn, repeats: int, warmup: int) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return times
-
-
 def max_err(a, b) -> float:
     return max(float((x.detach().double() - y.detach().double()).abs().max())
                for x, y in zip(a, b, strict=True))
@@ -98,16 +79,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", type=Path, default=None,
                     help="default bench/results/skin.json, skin_quick.json with --quick")
     args = ap.parse_args(argv)
-    if args.json is None:  # a quick run must not overwrite the real results
-        args.json = ROOT / "bench" / "results" / ("skin_quick.json" if args.quick
-                                                  else "skin.json")
+    args.json = args.json or results_path("skin", args.quick)
     repeats, warmup = (3, 1) if args.quick else (args.repeats, 2)
 
-    rt = get_runtime()
+    env = environment()
+    print_environment(env)
     n, k, b, j = args.points, args.k, args.batch, args.joints
-    print(f"OpenCL device: {rt.name}")
-    print(f"torch {torch.__version__} ({torch.get_num_threads()} threads), "
-          f"python {platform.python_version()}")
     print(f"problem: {n} points x {k} weights x batch {b}, {j} joints, "
           f"rotations={'yes' if args.rotations else 'no'}")
 
@@ -129,11 +106,10 @@ def main(argv: list[str] | None = None) -> dict:
 
     results = {}
     for name in ("opencl", "torch"):
-        fwd = timed(lambda name=name: run_once(name, problem, args.rotations, grad_out, False),
-                    repeats, warmup)
-        both = timed(lambda name=name: run_once(name, problem, args.rotations, grad_out, True),
-                     repeats, warmup)
-        f_med, fb_med = statistics.median(fwd), statistics.median(both)
+        fwd, both = (time_calls({name: lambda name=name, bw=bw: run_once(
+            name, problem, args.rotations, grad_out, bw)}, repeats, warmup)[0][name]
+            for bw in (False, True))
+        f_med, fb_med = median(fwd), median(both)
         results[name] = {
             "forward_s": f_med, "forward_backward_s": fb_med,
             "forward_points_per_s": n * b / f_med,
@@ -143,24 +119,12 @@ def main(argv: list[str] | None = None) -> dict:
     speed_f = results["torch"]["forward_s"] / results["opencl"]["forward_s"]
     speed_fb = results["torch"]["forward_backward_s"] / results["opencl"]["forward_backward_s"]
 
-    print(f"{'backend':8} {'fwd ms':>9} {'fwd pts/s':>12} {'fwd+bwd ms':>11} "
-          f"{'fwd+bwd pts/s':>14} {'max err fwd':>12} {'max err grad':>13}")
-    for name in ("opencl", "torch"):
-        r, e = results[name], errors[name]
-        print(f"{name:8} {r['forward_s'] * 1e3:9.1f} {r['forward_points_per_s']:12.3e} "
-              f"{r['forward_backward_s'] * 1e3:11.1f} {r['forward_backward_points_per_s']:14.3e} "
-              f"{e['forward']:12.2e} {e['backward']:13.2e}")
-    print(f"speed-up OpenCL / reference: forward {speed_f:.1f}x, forward+backward "
-          f"{speed_fb:.1f}x (target >= 5x on forward+backward)")
-    print(f"(errors vs a float64 reference; output magnitude {scale['forward']:.3g}, "
-          f"gradient magnitude {scale['backward']:.3g})")
-
     data = {
         "benchmark": "skin",
-        "device": rt.name,
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
-        "python": platform.python_version(),
+        "device": env["opencl_device"],
+        "torch": env["torch"],
+        "torch_threads": env["torch_threads"],
+        "python": env["python"],
         "machine": platform.machine(),
         "problem": {"points": n, "k": k, "batch": b, "joints": j,
                     "rotations": bool(args.rotations), "quick": bool(args.quick),
@@ -172,6 +136,9 @@ def main(argv: list[str] | None = None) -> dict:
         "speedup_forward_backward": speed_fb,
         "timestamp": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    print(SKIN.text(data))
+    print(f"speed-up OpenCL / reference: forward {speed_f:.1f}x, forward+backward "
+          f"{speed_fb:.1f}x (target >= 5x on forward+backward)")
     write_json(args.json, data)
     print(f"wrote {args.json}")
     return data

@@ -17,27 +17,17 @@ fresh outputs costs: on this VM first-touch page faults are a large part of a so
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-
-try:
-    import gavatar_cl  # noqa: F401
-except ImportError:  # run as `python bench/sort.py` from a source checkout
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_json  # noqa: E402
+from common import environment, median, print_environment, results_path, time_calls, write_json
+from tables import SORT
 
 from gavatar_cl.cl.bridge import Transfer
 from gavatar_cl.cl.device import get_runtime
 from gavatar_cl.ops.sort import radix_sort, sort_pairs
-
-DEFAULT_JSON = Path(__file__).resolve().parent / "results" / "sort.json"
 
 
 def make_pairs(n: int, bits: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -59,24 +49,6 @@ def torch_sort(keys: torch.Tensor, values: torch.Tensor) -> tuple[torch.Tensor, 
         return keys[order], values[order]
     sk, order = torch.sort(keys, stable=True)
     return sk, values[order]
-
-
-def time_interleaved(fns: dict, repeat: int, warmup: int = 2) -> tuple[dict, dict]:
-    """Seconds per call of each ``fns[name]()``: ``warmup`` untimed rounds, then ``repeat``
-    rounds that call every function once in turn. Interleaving spreads the machine's slow
-    spells (shared host, frequency changes) over all contenders instead of one of them.
-    Returns ({name: [seconds...]}, {name: last result})."""
-    out = {}
-    for _ in range(warmup):
-        for name, fn in fns.items():
-            out[name] = fn()
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            out[name] = fn()
-            times[name].append(time.perf_counter() - t0)
-    return times, out
 
 
 def sort_into(rt, keys: torch.Tensor, values: torch.Tensor, bits: int,
@@ -117,9 +89,9 @@ def bench(n: int, bits: int, repeat: int) -> dict:
     rt = get_runtime()
     keys, values = make_pairs(n, bits)
     reused = (torch.empty_like(keys), torch.empty_like(values))
-    print(f"device: {rt.name}")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; "
-          f"n={n}, key bits={bits}, median of {repeat}")
+    env = environment()
+    print_environment(env)
+    print(f"n={n}, key bits={bits}, median of {repeat}")
 
     fns = {
         "torch.sort+gather": lambda: torch_sort(keys, values),
@@ -132,24 +104,24 @@ def bench(n: int, bits: int, repeat: int) -> dict:
         f"ours ({bits} bits, reused out)": "sort_pairs into the same output tensors every "
         "time, as the rasterizer's pooled buffers are: no fresh pages to fault in",
     }
-    times, outs = time_interleaved(fns, repeat)
+    times, outs = time_calls(fns, repeat, warmup=2)
     prepare, note = pyopencl_sorter(rt, bits)
     if prepare is not None:
         # Its default 2 bits per pass makes it ~20x slower: fewer rounds keep the run short.
         name = "pyopencl RadixSort"
-        t, o = time_interleaved({name: prepare(keys, values)}, max(1, min(repeat, 5)), 1)
+        t, o = time_calls({name: prepare(keys, values)}, max(1, min(repeat, 5)), 1)
         times.update(t)
         sk, sv = o[name]
         outs[name] = (sk.get().view(np.int64), sv.get().view(np.int32))
         notes[name] = note + ", input already on the device"
 
     ref_k, ref_v = outs["torch.sort+gather"]
-    t_torch = statistics.median(times["torch.sort+gather"])
+    t_torch = median(times["torch.sort+gather"])
     results: dict[str, dict] = {}
     for name, ts in times.items():
         sk = torch.as_tensor(np.asarray(outs[name][0])).view(torch.int64)
         sv = torch.as_tensor(np.asarray(outs[name][1])).view(torch.int32)
-        med = statistics.median(ts)
+        med = median(ts)
         results[name] = {
             "median_s": med,
             "min_s": min(ts),
@@ -164,22 +136,17 @@ def bench(n: int, bits: int, repeat: int) -> dict:
     if prepare is None:
         results["pyopencl RadixSort"] = {"skipped": note}
 
-    for name, r in results.items():
-        if "skipped" in r:
-            print(f"  {name:22s} skipped: {r['skipped']}")
-            continue
-        print(f"  {name:30s} {r['mkeys_per_s']:7.2f} Mkeys/s (best {r['best_mkeys_per_s']:6.2f})"
-              f"  {r['median_s'] * 1e3:7.2f} ms  x{r['ratio_vs_torch']:.2f} vs torch"
-              f"  {'ok' if r['correct'] else 'WRONG'}")
-    return {
-        "device": rt.name,
-        "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
+    data = {
+        "device": env["opencl_device"],
+        "torch": env["torch"],
+        "torch_threads": env["torch_threads"],
         "n": n,
         "bits": bits,
         "repeat": repeat,
         "results": results,
     }
+    print(SORT.text(data))
+    return data
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -194,8 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.n, args.repeat = 10_000, 3
-    if args.json is None:  # a quick run must not overwrite the real results
-        args.json = DEFAULT_JSON.with_name("sort_quick.json") if args.quick else DEFAULT_JSON
+    args.json = args.json or results_path("sort", args.quick)
     if not 1 <= args.bits <= 64:
         p.error("--bits must be in 1..64")
     if args.n < 1 or args.repeat < 1:

@@ -26,21 +26,28 @@ grows by more than 1.5x over the previous.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+import torch
+from common import (
+    WorkerError,
+    command,
+    environment,
+    median,
+    print_environment,
+    results_path,
+    serve,
+    spawn,
+    write_json,
+)
+from scenes import general_scene
+from tables import STRESS
 
-ensure_importable()
-
-import torch  # noqa: E402
-from scenes import general_scene  # noqa: E402
+from gavatar_cl.rendering import rasterize_gaussians
 
 KNEE = 1.5
 MIB = 1 << 20
@@ -57,8 +64,6 @@ def _inputs(scene: dict) -> dict:
 
 
 def _render(sc: dict, settings):
-    from gavatar_cl.rendering import rasterize_gaussians
-
     img, _, extras = rasterize_gaussians(
         sc["means3D"], sc["means2D"], sc["opacities"], sc["shs"], sc["colors_precomp"],
         sc["scales"], sc["rotations"], sc["cov3D_precomp"], settings, backend="opencl")
@@ -100,12 +105,10 @@ def worker(n: int, size: int, repeat: int) -> dict:
 def _spawn(n: int, size: int, repeat: int) -> dict:
     """The worker's result, or ``{"error": ...}`` if it failed (a negative return code is
     the signal that killed it: -9 is usually the kernel's out-of-memory killer)."""
-    cmd = [sys.executable, __file__, "--worker", str(n), str(size), "--repeat", str(repeat)]
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    if out.returncode != 0:
-        return {"n": n, "size": size, "returncode": out.returncode,
-                "error": (out.stderr.strip().splitlines() or ["(no output)"])[-1][-500:]}
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    try:
+        return spawn(__file__, f"n={n} size={size}", n=n, size=size, repeat=repeat)
+    except WorkerError as exc:
+        return {"n": n, "size": size, "returncode": exc.returncode, "error": exc.last_line}
 
 
 def _available_mb() -> float:
@@ -193,36 +196,21 @@ def _knees(results: list[dict], quick: bool) -> dict:
     return out
 
 
-def _table(results: list[dict], skipped: list[dict]) -> str:
-    rows = [f"{'N':>9} {'size':>5} {'fwd ms':>9} {'f+b ms':>9} {'isects':>10} {'peak MB':>8} "
-            f"{'ns/G f+b':>9} {'ns/px f+b':>10} {'nonfinite':>9}"]
-    for r in results:
-        rows.append(f"{r['n']:9d} {r['size']:5d} {r['forward_ms']:9.1f} "
-                    f"{r['forward_backward_ms']:9.1f} {r['num_intersections']:10d} "
-                    f"{r['peak_rss_mb']:8.0f} {1e6 * r['forward_backward_ms'] / r['n']:9.1f} "
-                    f"{1e6 * r['forward_backward_ms'] / r['pixels']:10.1f} "
-                    f"{r['nonfinite_total']:9d}")
-    for s in skipped:
-        rows.append(f"{s['n']:9d} {s['size']:5d}  skipped: {s['reason']}")
-    return "\n".join(rows)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--budget", type=float, default=540.0,
                    help="seconds for the whole grid; combinations predicted past it are skipped")
     p.add_argument("--quick", action="store_true", help="10k/50k Gaussians at 256/512")
-    p.add_argument("--json", default=str(RESULTS / "stress.json"))
-    p.add_argument("--worker", nargs=2, type=int, metavar=("N", "SIZE"), help=argparse.SUPPRESS)
+    p.add_argument("--json", default=None,
+                   help="default bench/results/stress.json, stress_quick.json with --quick")
+    p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        print(json.dumps(worker(args.worker[0], args.worker[1], args.repeat)))
-        return 0
+        return serve(args.worker, worker)
     if args.quick:
         args.repeat, args.budget = 2, 50.0
-        if args.json == str(RESULTS / "stress.json"):
-            args.json = str(RESULTS / "stress_quick.json")
+    args.json = args.json or results_path("stress", args.quick)
     env = environment()
     print_environment(env)
     print(f"general scene (SH-3, anisotropic), forward and forward+backward, median of "
@@ -265,7 +253,7 @@ def main(argv=None) -> int:
             continue
         r["sweeps"] = [sweep]
         results.append(r)
-    print(_table(results, skipped))
+    print(STRESS.text({"results": results, "skipped": skipped}))
     knees = _knees(results, args.quick)
     for k in knees.values():
         print(k["statement"])
@@ -277,9 +265,8 @@ def main(argv=None) -> int:
     for r in errors:
         print(f"FAIL: n={r['n']} size={r['size']}: the worker failed (exit {r['returncode']})")
     out = write_json(args.json, {
-        "benchmark": "stress", "command": " ".join(
-            ["python", "bench/stress.py"] + (argv if argv is not None else sys.argv[1:])),
-        "environment": env, "repeat": args.repeat, "budget_s": args.budget,
+        "benchmark": "stress", "command": command("stress.py", argv), "environment": env,
+        "repeat": args.repeat, "budget_s": args.budget,
         "results": results, "skipped": skipped, "errors": errors, "linearity": knees,
         "knee_factor": KNEE, "nonfinite_total": sum(r["nonfinite_total"] for r in results),
         "passed": not bad and not errors, "wall_s": time.perf_counter() - t_start})

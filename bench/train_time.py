@@ -31,12 +31,19 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ensure_importable, environment, median, print_environment, write_json  # noqa: E402,I001
+import numpy as np
+from avatars import CACHE, demo_model_config, small_subject
+from common import command, environment, median, print_environment, results_path, write_json
+from tables import TRAIN_TIME
 
-ensure_importable()
-
-from scenes import CACHE, demo_model_config, small_subject  # noqa: E402
+from gavatar_cl.avatar.model import AvatarConfig
+from gavatar_cl.data import io, load_subject
+from gavatar_cl.demo import DEMO
+from gavatar_cl.eval.metrics import evaluate_run
+from gavatar_cl.train.loop import _perm
+from gavatar_cl.train.runs import history_path, split_tensors
+from gavatar_cl.train.stage1 import TrainConfig, train_stage1
+from gavatar_cl.train.stage2 import Stage2Config, train_stage2
 
 BACKENDS = ("opencl", "torch")
 PHASES = ("data", "network", "skinning", "rasterize", "loss", "backward", "optimizer", "total",
@@ -67,8 +74,6 @@ PAPER_SCHEDULE = {
 
 
 def _history(run: Path, stage: int) -> list[dict]:
-    from gavatar_cl.train.runs import history_path
-
     return json.loads(history_path(run, stage).read_text())["iterations"]
 
 
@@ -88,10 +93,6 @@ def _phase_medians(hist: list[dict], warmup: int, seconds: float, data_s: float)
 def _data_per_iteration(data: Path, size: int, n: int = 50) -> tuple[float, float]:
     """(seconds to load and resize the train split once, seconds per iteration to draw a
     batch as the loop does: the epoch's frame order and the indexing)."""
-    from gavatar_cl.data import load_subject
-    from gavatar_cl.train.loop import _perm
-    from gavatar_cl.train.runs import split_tensors
-
     t0 = time.perf_counter()
     subject = load_subject(data, splits=["train"])
     tr = subject["train"]
@@ -107,17 +108,12 @@ def _data_per_iteration(data: Path, size: int, n: int = 50) -> tuple[float, floa
 
 
 def _num_joints(split) -> int:
-    import numpy as np
-
     return int(np.asarray(split.body_pose).reshape(len(split), -1, 3).shape[1])
 
 
 def time_stage1(out: Path, data: Path, train_cfg, model_cfg, backend: str, iters: int,
                 warmup: int, data_s: float) -> dict:
     """Stage 1 on a fresh run, stopped after ``warmup + iters`` iterations."""
-    from gavatar_cl.data import load_subject
-    from gavatar_cl.train.stage1 import train_stage1
-
     if out.exists():
         shutil.rmtree(out)
     n = len(load_subject(data, splits=["train"])["train"])
@@ -134,8 +130,6 @@ def time_stage2(out: Path, source: Path, data: Path, cfg2, backend: str, iters: 
                 warmup: int, data_s: float) -> dict:
     """Stage 2 on a copy of ``source`` (a run with a finished stage 1), switched to
     ``backend``, stopped after ``warmup + iters`` iterations."""
-    from gavatar_cl.train.stage2 import train_stage2
-
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
@@ -156,16 +150,12 @@ def time_stage2(out: Path, source: Path, data: Path, cfg2, backend: str, iters: 
 
 
 def _train_frames(data) -> int:
-    from gavatar_cl.data import load_subject
-
     return len(load_subject(data, splits=["train"])["train"])
 
 
 def history_phases(run: Path, skip: int = 2) -> list[dict]:
     """Median phases over a longer run's whole history (a cross-check of the short timing
     runs on a noisy machine): the curve run trained here, or the given run."""
-    from gavatar_cl.train.runs import history_path
-
     backend = json.loads((run / "config.json").read_text())["train"]["backend"]
     out = []
     for s in (1, 2):
@@ -199,8 +189,6 @@ def projection(phases: list[dict], sched: dict) -> dict:
 
 def _curve_from_run(run: Path) -> dict:
     """Train PSNR per iteration and the test PSNR at each stage's end, from a finished run."""
-    from gavatar_cl.train.runs import history_path
-
     stages, points, t0 = [], [], 0.0
     for s in (1, 2):
         if not history_path(run, s).is_file():
@@ -229,10 +217,6 @@ def _curve_by_training(out: Path, data: Path, size: int, quick: bool, e1: int, e
                        checks1: list[int], checks2: list[int]) -> dict:
     """Train the DEMO model (QUICK's toy with ``quick``) on a compressed schedule, pausing
     (checkpoint, ``stop_after``) to evaluate test PSNR; resumes continue exactly."""
-    from gavatar_cl.eval.metrics import evaluate_run
-    from gavatar_cl.train.stage1 import TrainConfig, train_stage1
-    from gavatar_cl.train.stage2 import Stage2Config, train_stage2
-
     if out.exists():
         shutil.rmtree(out)
     tc = TrainConfig(epochs=e1, image_size=size, ckpt_every=0)
@@ -264,8 +248,6 @@ def _curve_by_training(out: Path, data: Path, size: int, quick: bool, e1: int, e
 
 
 def _demo_epochs() -> str:
-    from gavatar_cl.demo import DEMO
-
     return f"{DEMO['epochs']} + {DEMO['stage2_epochs']} epochs of 100 frames"
 
 
@@ -275,9 +257,6 @@ def plot(curve: dict, path: Path, title: str) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from gavatar_cl.data import io
 
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=110)
     colours = {1: "tab:blue", 2: "tab:orange"}
@@ -310,15 +289,6 @@ def plot(curve: dict, path: Path, title: str) -> Path:
 
 # --- main --------------------------------------------------------------------------------
 
-def _table(phases: list[dict]) -> str:
-    rows = [f"{'stage':5} {'backend':7} " + " ".join(f"{k:>9}" for k in PHASES)]
-    for p in phases:
-        rows.append(f"{p['stage']:5} {p['backend']:7} "
-                    + " ".join(f"{1e3 * p['phases_s'][k]:9.1f}" for k in PHASES))
-    return "\n".join(rows) + "\n(ms per iteration, batch 1; medians after warm-up; total = " \
-        "data + the loop's timed step; other: the loop's bookkeeping, not in total)"
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", default=None, help="a trained run: time its configuration on "
@@ -333,14 +303,14 @@ def main(argv=None) -> int:
                    help="compressed schedule of the PSNR curve trained here (no --run)")
     p.add_argument("--paper-stage2-epochs", type=int, default=PAPER_SCHEDULE["stage2_epochs"])
     p.add_argument("--quick", action="store_true", help="a toy subject and model")
-    p.add_argument("--json", default=str(RESULTS / "train_time.json"))
+    p.add_argument("--json", default=None, help="default bench/results/train_time.json, "
+                   "train_time_quick.json with --quick")
     p.add_argument("--plot", default=None, help="PNG (default: beside the JSON)")
     args = p.parse_args(argv)
     if args.quick:
         args.iters, args.torch_iters, args.warmup = 2, 1, 1
         args.curve_epochs = [2, 1]
-        if args.json == str(RESULTS / "train_time.json"):
-            args.json = str(RESULTS / "train_time_quick.json")
+    args.json = args.json or results_path("train_time", args.quick)
     plot_path = Path(args.plot) if args.plot else Path(args.json).with_suffix(".png")
     env = environment()
     print_environment(env)
@@ -350,10 +320,6 @@ def main(argv=None) -> int:
         sched["assumptions"] = sched["assumptions"] + [
             f"stage 2: {args.paper_stage2_epochs} epochs (--paper-stage2-epochs)"]
     tag = "_quick" if args.quick else ""
-    from gavatar_cl.avatar.model import AvatarConfig
-    from gavatar_cl.train.stage1 import TrainConfig
-    from gavatar_cl.train.stage2 import Stage2Config
-
     if args.run:
         run = Path(args.run)
         cfg = json.loads((run / "config.json").read_text())
@@ -407,7 +373,7 @@ def main(argv=None) -> int:
         print(f"  timing stage 2 / {be} ({warm} + {iters} iterations) ...", flush=True)
         phases.append(time_stage2(CACHE / f"train_time_s2_{be}{tag}", source, data, cfg2, be,
                                   iters, warm, data_s))
-    print(_table(phases))
+    print(TRAIN_TIME.text({"phases": phases, "phase_keys": list(PHASES)}))
     print(f"data: the train split loads and resizes once in {load_s:.2f} s; a batch then "
           f"costs {1e6 * data_s:.0f} us")
     proj = projection(phases, sched)
@@ -433,8 +399,7 @@ def main(argv=None) -> int:
                f"{env['opencl_device'].split(' (')[0][:40]})")
     print(f"wrote {png}")
     out = write_json(args.json, {
-        "benchmark": "train_time", "command": " ".join(
-            ["python", "bench/train_time.py"] + (argv if argv is not None else sys.argv[1:])),
+        "benchmark": "train_time", "command": command("train_time.py", argv),
         "environment": env, "setup": setup, "paper_minutes": PAPER_MINUTES,
         "paper_schedule": sched, "phases": phases, "phase_keys": list(PHASES),
         "data_load_once_s": load_s, "data_per_iteration_s": data_s, "projection": proj,
