@@ -9,6 +9,7 @@ without installing it.
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
@@ -65,6 +66,28 @@ def results_path(name: str, quick: bool) -> Path:
     """bench/results/NAME.json, or NAME_quick.json: a quick run never overwrites the real
     results."""
     return RESULTS / f"{name}{'_quick' if quick else ''}.json"
+
+
+class BenchParser(argparse.ArgumentParser):
+    """A benchmark's command line with the options every one has: ``--quick`` (a small run:
+    what the tests run) and ``--json`` (default ``results_path(name, quick)``); with
+    ``workers``, the hidden ``--worker SPEC`` that ``spawn`` passes."""
+
+    def __init__(self, doc: str, name: str, quick_help: str, workers: bool = False):
+        super().__init__(description=doc.split("\n\n")[0])
+        self.name = name
+        self.add_argument("--quick", action="store_true", help=quick_help)
+        self.add_argument("--json", type=Path, default=None,
+                          help=f"default bench/results/{name}.json, {name}_quick.json with "
+                               "--quick")
+        if workers:
+            self.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
+
+    def parse_args(self, args=None, namespace=None):
+        ns = super().parse_args(args, namespace)
+        if ns.json is None:
+            ns.json = results_path(self.name, ns.quick)
+        return ns
 
 
 def command(script: str, argv: list[str] | None) -> str:

@@ -27,7 +27,6 @@ and blend, medians over ``--frames`` frames after ``--warmup`` (the torch refere
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import resource
@@ -38,13 +37,13 @@ from pathlib import Path
 import torch
 from avatars import CACHE, animation_setup, short_run, small_subject
 from common import (
+    BenchParser,
     append,
     command,
     environment,
     median,
     medians_ms,
     print_environment,
-    results_path,
     serve,
     spawn,
     stages,
@@ -319,15 +318,12 @@ def avatar_section(args) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = BenchParser(__doc__, "fps", "small scenes, few repeats", workers=True)
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
     p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--n", type=int, default=100_000)
     p.add_argument("--repeat", type=int, default=11)
-    p.add_argument("--quick", action="store_true", help="small scenes, few repeats")
-    p.add_argument("--json", default=None,
-                   help="default bench/results/fps.json, fps_quick.json with --quick")
     p.add_argument("--parts", nargs="+", default=["scenes", "avatar"],
                    choices=["scenes", "avatar"],
                    help="rasterizer scenes and/or the trained avatar's animation")
@@ -339,14 +335,12 @@ def main(argv=None) -> int:
                    help="avatar frames measured by the torch reference at <= 512 (half at "
                         "larger sizes)")
     p.add_argument("--warmup", type=int, default=2, help="avatar frames before measuring")
-    p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         return serve(args.worker, _work)
     if args.quick:
         args.size, args.n, args.repeat = 128, 5000, 3
         args.avatar_sizes, args.frames, args.torch_frames, args.warmup = [256], 4, 2, 1
-    args.json = args.json or results_path("fps", args.quick)
     env = environment()
     print_environment(env)
     results = []

@@ -28,7 +28,6 @@ and schedule), not with a fully trained one.
 
 from __future__ import annotations
 
-import argparse
 import math
 import shutil
 import sys
@@ -37,7 +36,7 @@ from pathlib import Path
 
 import torch
 from avatars import CACHE, animation_setup, cached_subject
-from common import command, environment, median, print_environment, results_path, write_json
+from common import BenchParser, command, environment, median, print_environment, write_json
 from tables import PARETO
 
 from gavatar_cl.avatar.model import AvatarConfig
@@ -252,10 +251,9 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = BenchParser(__doc__, "pareto", "tiny subject, 3 configs (< 1 min)")
     p.add_argument("--data", default=None,
                    help="a subject folder (default: a reduced generated subject, cached)")
-    p.add_argument("--quick", action="store_true", help="tiny subject, 3 configs (< 1 min)")
     p.add_argument("--configs", nargs="+", default=None, help="a subset of the configs, by name")
     p.add_argument("--iters", type=int, default=None,
                    help="training iterations, the same for every config (default 150; quick 12)")
@@ -267,7 +265,6 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=None, help="animation frames before those")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
     p.add_argument("--workdir", default=None, help="where the runs go (default: the cache)")
-    p.add_argument("--json", default=None)
     p.add_argument("--png", default=None)
     args = p.parse_args(argv)
     q = args.quick
@@ -278,7 +275,6 @@ def main(argv=None) -> int:
     args.frames = args.frames or (6 if q else 40)
     args.warmup = args.warmup if args.warmup is not None else (1 if q else 2)
     stem = "pareto_quick" if q else "pareto"
-    args.json = Path(args.json or results_path("pareto", q))
     args.png = Path(args.png or args.json.with_suffix(".png"))
     work = Path(args.workdir or CACHE / f"{stem}_runs")
 

@@ -24,7 +24,6 @@ operations in the flop column; against a float FMA peak that is a rough yardstic
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
@@ -32,13 +31,13 @@ import numpy as np
 import pyopencl as cl
 import torch
 from common import (
+    BenchParser,
     append,
     command,
     environment,
     median,
     medians_ms,
     print_environment,
-    results_path,
     stages,
     time_calls,
     write_json,
@@ -321,21 +320,17 @@ def _table(peak: dict, kr: dict) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = BenchParser(__doc__, "peak", "small buffer and scene, few repeats")
     p.add_argument("--n", type=int, default=100_000)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--repeat", type=int, default=11)
     p.add_argument("--buffer-mb", type=int, default=None,
                    help="bandwidth buffer size (default: max(256, 2 x device cache) MB)")
-    p.add_argument("--quick", action="store_true", help="small buffer and scene, few repeats")
-    p.add_argument("--json", default=None,
-                   help="default bench/results/peak.json, peak_quick.json with --quick")
     args = p.parse_args(argv)
     target_s = 0.05
     if args.quick:
         args.n, args.repeat, target_s = 20_000, 3, 0.02
         args.buffer_mb = args.buffer_mb or 256
-    args.json = args.json or results_path("peak", args.quick)
     env = environment()
     print_environment(env)
     rt = get_runtime()

@@ -12,13 +12,11 @@ OpenCL result against a float64 reference; writes the same as JSON, atomically.
 
 from __future__ import annotations
 
-import argparse
 import platform
 import time
-from pathlib import Path
 
 import torch
-from common import environment, median, print_environment, results_path, time_calls, write_json
+from common import BenchParser, environment, median, print_environment, time_calls, write_json
 from tables import SKIN
 
 from gavatar_cl.ops.lbs import lbs
@@ -68,18 +66,14 @@ def max_err(a, b) -> float:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = BenchParser(__doc__, "skin", "~10 s run: fewer repeats")
     ap.add_argument("--points", type=int, default=200_000)
     ap.add_argument("--k", type=int, default=9)
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--joints", type=int, default=104)
     ap.add_argument("--rotations", action="store_true", help="also carry quaternions")
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--quick", action="store_true", help="~10 s run: fewer repeats")
-    ap.add_argument("--json", type=Path, default=None,
-                    help="default bench/results/skin.json, skin_quick.json with --quick")
     args = ap.parse_args(argv)
-    args.json = args.json or results_path("skin", args.quick)
     repeats, warmup = (3, 1) if args.quick else (args.repeats, 2)
 
     env = environment()

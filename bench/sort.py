@@ -16,13 +16,11 @@ fresh outputs costs: on this VM first-touch page faults are a large part of a so
 
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
 import torch
-from common import environment, median, print_environment, results_path, time_calls, write_json
+from common import BenchParser, environment, median, print_environment, time_calls, write_json
 from tables import SORT
 
 from gavatar_cl.cl.bridge import Transfer
@@ -150,18 +148,13 @@ def bench(n: int, bits: int, repeat: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = BenchParser(__doc__, "sort", "tiny run (n=10000, 3 repeats)")
     p.add_argument("--n", type=int, default=1 << 20, help="pairs to sort (default 2**20)")
     p.add_argument("--bits", type=int, default=42, help="bits used by the keys (1..64)")
     p.add_argument("--repeat", type=int, default=11, help="timed runs, median reported")
-    p.add_argument("--json", type=Path, default=None,
-                   help="where to write results (default bench/results/sort.json, "
-                   "sort_quick.json with --quick)")
-    p.add_argument("--quick", action="store_true", help="tiny run (n=10000, 3 repeats)")
     args = p.parse_args(argv)
     if args.quick:
         args.n, args.repeat = 10_000, 3
-    args.json = args.json or results_path("sort", args.quick)
     if not 1 <= args.bits <= 64:
         p.error("--bits must be in 1..64")
     if args.n < 1 or args.repeat < 1:

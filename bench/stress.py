@@ -25,7 +25,6 @@ grows by more than 1.5x over the previous.
 
 from __future__ import annotations
 
-import argparse
 import os
 import resource
 import sys
@@ -34,12 +33,12 @@ from pathlib import Path
 
 import torch
 from common import (
+    BenchParser,
     WorkerError,
     command,
     environment,
     median,
     print_environment,
-    results_path,
     serve,
     spawn,
     write_json,
@@ -197,20 +196,15 @@ def _knees(results: list[dict], quick: bool) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = BenchParser(__doc__, "stress", "10k/50k Gaussians at 256/512", workers=True)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--budget", type=float, default=540.0,
                    help="seconds for the whole grid; combinations predicted past it are skipped")
-    p.add_argument("--quick", action="store_true", help="10k/50k Gaussians at 256/512")
-    p.add_argument("--json", default=None,
-                   help="default bench/results/stress.json, stress_quick.json with --quick")
-    p.add_argument("--worker", metavar="SPEC", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         return serve(args.worker, worker)
     if args.quick:
         args.repeat, args.budget = 2, 50.0
-    args.json = args.json or results_path("stress", args.quick)
     env = environment()
     print_environment(env)
     print(f"general scene (SH-3, anisotropic), forward and forward+backward, median of "

@@ -22,7 +22,6 @@ compressed schedule, evaluating test PSNR at checkpoints; time is the loop's tra
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -33,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 from avatars import CACHE, demo_model_config, small_subject
-from common import command, environment, median, print_environment, results_path, write_json
+from common import BenchParser, command, environment, median, print_environment, write_json
 from tables import TRAIN_TIME
 
 from gavatar_cl.avatar.model import AvatarConfig
@@ -290,7 +289,7 @@ def plot(curve: dict, path: Path, title: str) -> Path:
 # --- main --------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = BenchParser(__doc__, "train_time", "a toy subject and model")
     p.add_argument("--run", default=None, help="a trained run: time its configuration on "
                    "copies, read its PSNR curve")
     p.add_argument("--data", default=None, help="subject folder (default: the run's, or a "
@@ -302,15 +301,11 @@ def main(argv=None) -> int:
     p.add_argument("--curve-epochs", type=int, nargs=2, default=[8, 2], metavar=("E1", "E2"),
                    help="compressed schedule of the PSNR curve trained here (no --run)")
     p.add_argument("--paper-stage2-epochs", type=int, default=PAPER_SCHEDULE["stage2_epochs"])
-    p.add_argument("--quick", action="store_true", help="a toy subject and model")
-    p.add_argument("--json", default=None, help="default bench/results/train_time.json, "
-                   "train_time_quick.json with --quick")
     p.add_argument("--plot", default=None, help="PNG (default: beside the JSON)")
     args = p.parse_args(argv)
     if args.quick:
         args.iters, args.torch_iters, args.warmup = 2, 1, 1
         args.curve_epochs = [2, 1]
-    args.json = args.json or results_path("train_time", args.quick)
     plot_path = Path(args.plot) if args.plot else Path(args.json).with_suffix(".png")
     env = environment()
     print_environment(env)
