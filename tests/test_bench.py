@@ -13,6 +13,17 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(scope="module")
+def report():
+    """bench/report.py (and the bench/tables.py it imports), as the scripts see them."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import report
+        yield report
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+
+
 def _run(script: str, out: Path, *extra: str) -> dict:
     res = subprocess.run([sys.executable, str(ROOT / "bench" / script), "--quick", "--json",
                           str(out), *extra], capture_output=True, text=True, timeout=300)
@@ -21,8 +32,40 @@ def _run(script: str, out: Path, *extra: str) -> dict:
     return json.loads(out.read_text())
 
 
-def test_fps_quick(tmp_path):
+def _rows_in_readme(section: list[str], n: int) -> None:
+    """A README section rendered from a quick run's JSON holds a table of ``n`` rows."""
+    table = [ln for ln in section if ln.startswith("|")]
+    assert len(table) == n + 2 and set(table[1]) == set("|-")
+    assert all(ln.count("|") == table[0].count("|") for ln in table)
+
+
+def test_table_renders_text_and_markdown(report):
+    """One spec: the same cells in the terminal and in Markdown, each rendering's own
+    columns, short terminal headers, missing values as "-", ready-made (skipped) rows."""
+    from tables import Col, Raw, Table
+
+    t = Table([Col("name", "name", left=True), Col("time ms", "t.ms", "{:.1f}", "ms"),
+               Col("note", "note", only="markdown"), Col("runs", "runs", only="text")],
+              rows=lambda d: d["rows"] + [Raw(["c", "skipped: too big"])], note="(medians)")
+    doc = {"rows": [{"name": "a", "t": {"ms": 12.345}, "note": "x", "runs": 3},
+                    {"name": "bb", "t": {}, "note": "y", "runs": 10}]}
+    assert t.markdown(doc) == ["| name | time ms | note |", "|---|---|---|",
+                               "| a | 12.3 | x |", "| bb | - | y |",
+                               "| c | skipped: too big | |"]
+    assert t.text(doc).split("\n") == ["name   ms runs", "a    12.3    3", "bb      -   10",
+                                        "c    skipped: too big", "(medians)"]
+
+
+def test_readme_block_is_the_results(report):
+    """The README's benchmark section is what bench/report.py makes of bench/results/."""
+    parts = report.readme_parts((ROOT / "README.md").read_text())
+    assert parts is not None, "README.md lacks the bench markers"
+    assert parts[1] == report.block(), "README out of date: run python bench/report.py"
+
+
+def test_fps_quick(tmp_path, report):
     d = _run("fps.py", tmp_path / "fps.json")
+    _rows_in_readme(report.fps_section(d), 4)
     assert {(r["scene"], r["backend"]) for r in d["results"]} == {
         (s, b) for s in ("avatar", "general") for b in ("opencl", "torch")}
     for r in d["results"]:
@@ -33,16 +76,19 @@ def test_fps_quick(tmp_path):
 
 
 @pytest.mark.parametrize("script", ["sort.py", "skin.py"])
-def test_other_benchmarks_quick(tmp_path, script):
+def test_other_benchmarks_quick(tmp_path, script, report):
     d = _run(script, tmp_path / "out.json")
     assert d["results"]
+    section = report.sort_section if script == "sort.py" else report.skin_section
+    _rows_in_readme(section(d), len(d["results"]))
     if script == "sort.py":
         assert all(r["correct"] for r in d["results"].values())
 
 
-def test_peak_quick(tmp_path):
+def test_peak_quick(tmp_path, report):
     """Device peak and the roofline of the rasterizer's kernels (bench/peak.py)."""
     d = _run("peak.py", tmp_path / "peak.json")
+    _rows_in_readme(report.peak_section(d), len(d["roofline"]["kernels"]))
     peak = d["peak"]
     # plausible for anything from a small CPU to a large GPU
     assert 0.5 < peak["fma"]["gflops"] < 2e5
@@ -60,9 +106,10 @@ def test_peak_quick(tmp_path):
         assert 0 < rows[name]["fraction_of_roofline"] <= 1.5, name
 
 
-def test_stress_quick(tmp_path):
+def test_stress_quick(tmp_path, report):
     """Large-ish scenes render and back-propagate with no non-finite value (bench/stress.py)."""
     d = _run("stress.py", tmp_path / "stress.json")
+    _rows_in_readme(report.stress_section(d), len(d["results"]) + len(d["skipped"]))
     assert d["passed"] and d["nonfinite_total"] == 0
     assert {(r["n"], r["size"]) for r in d["results"]} == {
         (n, s) for n in (10_000, 50_000) for s in (256, 512)}
@@ -75,9 +122,10 @@ def test_stress_quick(tmp_path):
     assert d["linearity"]
 
 
-def test_fps_avatar_animation_quick(tmp_path):
+def test_fps_avatar_animation_quick(tmp_path, report):
     """A trained avatar's animation FPS, both stages and backends (bench/fps.py --quick)."""
     d = _run("fps.py", tmp_path / "fps.json", "--parts", "avatar")
+    _rows_in_readme(report.avatar_animation_section(d), 4)
     a = d["avatar_animation"]
     assert a["source"] == "built a short run" and a["note"]
     assert {(r["stage"], r["backend"], r["size"]) for r in a["results"]} == {
@@ -93,9 +141,10 @@ def test_fps_avatar_animation_quick(tmp_path):
     assert all(r["decode_once_ms"] > 0 for r in s1)
 
 
-def test_train_time_quick(tmp_path):
+def test_train_time_quick(tmp_path, report):
     """Per-iteration phases, the paper-schedule projection and the PSNR curve (toy)."""
     d = _run("train_time.py", tmp_path / "tt.json", "--plot", str(tmp_path / "tt.png"))
+    _rows_in_readme(report.train_time_section(d), 4)
     assert {(p["stage"], p["backend"]) for p in d["phases"]} == {
         (s, b) for s in (1, 2) for b in ("opencl", "torch")}
     for p in d["phases"]:
@@ -111,7 +160,7 @@ def test_train_time_quick(tmp_path):
     assert (tmp_path / "tt.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_pareto_quick(tmp_path):
+def test_pareto_quick(tmp_path, report):
     """Speed against error over model configurations (bench/pareto.py --quick)."""
     import math
 
@@ -120,6 +169,7 @@ def test_pareto_quick(tmp_path):
              str(tmp_path / "runs"))
     rows = d["results"]
     assert len(rows) >= 2 and "demo" in {r["name"] for r in rows}
+    _rows_in_readme(report.pareto_section(d), len(rows))
     assert d["protocol"]["iterations"] > 0 and not d["protocol"]["motion_refinement"]
     for r in rows:
         assert r["fps"] > 0 and r["s_per_iter"] > 0 and r["budget_s"] > 0, r["name"]
