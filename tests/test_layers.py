@@ -18,8 +18,10 @@ PACKAGE = Path(__file__).resolve().parent.parent / "gavatar_cl"
 #: except the root ``gavatar_cl``, which stands for its ``__init__.py`` only); a module is
 #: in the layer of its longest listed prefix.
 LAYERS: list[tuple[str, ...]] = [
-    # Definitions every layer shares: rasterizer settings, binning records, input checks.
-    ("gavatar_cl.settings", "gavatar_cl.binning", "gavatar_cl.validate"),
+    ("gavatar_cl.constants",),  # the kernels' constants and record layouts
+    # Definitions every layer shares: rasterizer settings, binning records, input checks,
+    # quaternion maths.
+    ("gavatar_cl.settings", "gavatar_cl.binning", "gavatar_cl.checks", "gavatar_cl.quaternions"),
     ("gavatar_cl.cl",),  # the OpenCL runtime
     ("gavatar_cl.ops",),  # kernels and their autograd ops
     ("gavatar_cl.reference",),  # the pure-torch reference backend
@@ -34,14 +36,9 @@ LAYERS: list[tuple[str, ...]] = [
     ("gavatar_cl.app", "gavatar_cl.__main__"),  # whole-run jobs and the gavatar command
 ]
 
-#: (importer, imported) module pairs that still go upward. Owned by the dispatch and
-#: validation work of issue 15 (item 2: ``ops/`` never imports ``reference/``; one backend
-#: registry), which removes them; this list is then emptied.
-KNOWN_VIOLATIONS: set[tuple[str, str]] = {
-    ("gavatar_cl.ops.lbs", "gavatar_cl.backend"),
-    ("gavatar_cl.ops.lbs", "gavatar_cl.reference.lbs"),
-    ("gavatar_cl.ops.sort", "gavatar_cl.reference.sort"),
-}
+#: (importer, imported) module pairs that may go upward: none. Add a pair here only with
+#: the reason beside it.
+KNOWN_VIOLATIONS: set[tuple[str, str]] = set()
 
 
 def _modules() -> dict[str, Path]:
@@ -147,8 +144,9 @@ def test_no_cycles_between_packages():
 
 
 @pytest.mark.parametrize("module,expected", [
-    ("gavatar_cl.ops.sort", 2), ("gavatar_cl.cl.device", 1), ("gavatar_cl.app.cli", 10),
-    ("gavatar_cl.runs", 8), ("gavatar_cl", 4), ("gavatar_cl.data.motions", 7),
+    ("gavatar_cl.ops.sort", 3), ("gavatar_cl.cl.device", 2), ("gavatar_cl.app.cli", 11),
+    ("gavatar_cl.runs", 9), ("gavatar_cl", 5), ("gavatar_cl.data.motions", 8),
+    ("gavatar_cl.constants", 0), ("gavatar_cl.checks", 1),
     ("gavatar_cl.unlisted", None),
 ])
 def test_layer_lookup(module, expected):
