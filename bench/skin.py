@@ -16,10 +16,16 @@ import platform
 import time
 
 import torch
-from common import BenchParser, environment, median, print_environment, time_calls, write_json
+from common import (
+    BenchParser,
+    environment,
+    median,
+    print_environment,
+    stages,
+    time_calls,
+    write_json,
+)
 from tables import SKIN
-
-from gavatar_cl.ops.lbs import lbs
 
 
 def make_problem(n: int, k: int, b: int, j: int, seed: int = 0, dtype=torch.float32):
@@ -50,7 +56,7 @@ def run_once(backend, problem, with_rot, grad_out, backward: bool):
     p = points.detach().requires_grad_(backward)
     tt = t.detach().requires_grad_(backward)
     r = rot.detach().requires_grad_(backward) if with_rot else None
-    out = lbs(p, idx, w, tt, r, backend=backend)
+    out = stages(backend).lbs(p, idx, w, tt, r)
     outs = out if isinstance(out, tuple) else (out,)
     if backward:
         loss = sum((o * g).sum() for o, g in zip(outs, grad_out, strict=True))
