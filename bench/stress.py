@@ -198,13 +198,16 @@ def _knees(results: list[dict], quick: bool) -> dict:
 def main(argv=None) -> int:
     p = BenchParser(__doc__, "stress", "10k/50k Gaussians at 256/512", workers=True)
     p.add_argument("--repeat", type=int, default=3)
-    p.add_argument("--budget", type=float, default=540.0,
-                   help="seconds for the whole grid; combinations predicted past it are skipped")
+    p.add_argument("--budget", type=float, default=None,
+                   help="seconds for the whole grid; combinations predicted past it are skipped "
+                        "(default 540, 50 with --quick)")
     args = p.parse_args(argv)
     if args.worker:
         return serve(args.worker, worker)
     if args.quick:
-        args.repeat, args.budget = 2, 50.0
+        args.repeat = 2
+    if args.budget is None:
+        args.budget = 50.0 if args.quick else 540.0
     env = environment()
     print_environment(env)
     print(f"general scene (SH-3, anisotropic), forward and forward+backward, median of "

@@ -108,7 +108,8 @@ def test_peak_quick(tmp_path, report):
 
 def test_stress_quick(tmp_path, report):
     """Large-ish scenes render and back-propagate with no non-finite value (bench/stress.py)."""
-    d = _run("stress.py", tmp_path / "stress.json")
+    # A budget that a loaded machine cannot exhaust: the grid is what this test checks.
+    d = _run("stress.py", tmp_path / "stress.json", "--budget", "250")
     _rows_in_readme(report.stress_section(d), len(d["results"]) + len(d["skipped"]))
     assert d["passed"] and d["nonfinite_total"] == 0
     assert {(r["n"], r["size"]) for r in d["results"]} == {
