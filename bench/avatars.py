@@ -26,7 +26,7 @@ CACHE = common.RESULTS / "cache"  # gitignored
 
 
 def demo_model_config(quick: bool = False):
-    """The DEMO model options of gavatar_cl/demo.py (QUICK's toy with ``quick``)."""
+    """The DEMO model options of gavatar_cl/app/demo.py (QUICK's toy with ``quick``)."""
     s = QUICK if quick else DEMO
     return AvatarConfig(**{k: s[k] for k in ("query_res", "feat_channels", "feat_res",
                                              "mlp_width", "mlp_depth", "mlp_skip",

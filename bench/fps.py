@@ -270,7 +270,7 @@ def _avatar_run(args) -> tuple[str, dict]:
         "note": (f"a short run on a generated {size}x{size} subject ({n_train} training "
                  f"frames): stage 1 and stage 2 for {n_train} iterations each, with the "
                  + ("QUICK toy" if args.quick else "DEMO") + " model options of "
-                 "gavatar_cl/demo.py. Its avatar is barely trained; FPS does not depend "
+                 "gavatar_cl/app/demo.py. Its avatar is barely trained; FPS does not depend "
                  "on training quality (same Gaussian count, same networks; the blending "
                  "work follows the splats' footprint: scale_median_texels and "
                  "num_intersections_last per row let one compare with a trained run).")}

@@ -4,7 +4,7 @@
     python bench/pareto.py                    # the same on a reduced generated subject
     python bench/pareto.py --quick            # a tiny generated subject, 3 configs (tests)
 
-One axis at a time is varied around the DEMO point of gavatar_cl/demo.py (256 px renders,
+One axis at a time is varied around the DEMO point of gavatar_cl/app/demo.py (256 px renders,
 UV 128, a 32-channel feature tensor, a 6x128 MLP, isotropic Gaussians of opacity 1 -- the
 paper's kernel): the query UV resolution (how many Gaussians), the render size, the
 network width (with the feature channels), and the kernel variant (anisotropic scales and

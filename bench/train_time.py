@@ -333,7 +333,7 @@ def main(argv=None) -> int:
         model_cfg = demo_model_config(args.quick)
         cfg2 = Stage2Config()
         setup = {"source": "generated subject, fresh runs", "data": str(data),
-                 "model": "QUICK (toy)" if args.quick else "DEMO (gavatar_cl/demo.py)"}
+                 "model": "QUICK (toy)" if args.quick else "DEMO (gavatar_cl/app/demo.py)"}
     setup.update(image_size=size, model_config=dataclasses.asdict(model_cfg),
                  lpips=bool(train_cfg.lpips_weights))
     print(f"setup: {setup['source']}; data {data}; {size}x{size}; model "
