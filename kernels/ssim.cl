@@ -6,23 +6,31 @@
  * work-item writes what another reads in the same launch: bitwise deterministic, no
  * atomics.
  *
- * ssim_hpass       global (W, H, P), any local size; one work-item per pixel.
+ * The pixel kernels take VEC (8 or 16) neighbouring pixels of a row as one vector: every
+ * tap is a vector load and a vector fma, so a CPU device runs them on its SIMD lanes (PoCL
+ * does not vectorise a tap loop across work-items). A lane past the image's edge reads 0,
+ * which is the zero padding itself, so borders take the same code and the same order of
+ * operations as the interior, and every VEC gives the same bits. A work-item takes RUN
+ * such vectors along its row: a whole row on a CPU (one dispatch per row, local (1,1,1)),
+ * one on a GPU (work-groups of up to 256 from the device's limits). XV = ceil(W / VEC).
+ *
+ * ssim_hpass       global (XV / RUN, H, P), any local size.
  *   in : a[P,H,W], b[P,H,W], w[WIN] (the normalised 1D window)
  *   out: h[5,P,H,W]: the horizontal pass of a, b, a*a, b*b, a*b
- * ssim_vpass       global (W, H, P), any local size; one work-item per pixel.
+ * ssim_vpass       global (XV / RUN, H, P), any local size.
  *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W))
  *   out: m[P,H,W] (the SSIM map); with COEF, coef[4,P,H,W]: d(mean SSIM)/d of
  *        mu_a, mu_b, E[a a] (= that of E[b b]) and E[a b] at each pixel
  * ssim_rowsum      global (H, P), any local size: rows[P,H] = sum over x of m, in order.
  * ssim_mean        global (B), any local size: out[B] = sum of the C*H row sums * inv_count.
- * ssim_hpass_grad  global (W, H, P): hc[4,P,H,W] = the horizontal pass of coef (the window
+ * ssim_hpass_grad  global (XV / RUN, H, P): hc[4,P,H,W] = the horizontal pass of coef (the window
  *   is symmetric, so the transposed filter is the filter; zero padding again).
- * ssim_vpass_grad  global (W, H, P): da = g[b] (V mu_a + 2 a V E + b V Eab), with GRAD_B
+ * ssim_vpass_grad  global (XV / RUN, H, P): da = g[b] (V mu_a + 2 a V E + b V Eab), with GRAD_B
  *   also db = g[b] (V mu_b + 2 b V E + a V Eab), V the vertical pass of hc.
  *   in : hc[4,P,H,W], a, b, g[B] (dL/d out), w, C (planes per image); out: da, db.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
- * GRAD_B. What limits it: memory traffic (each pass reads 2..5 maps of WIN taps, cached).
+ * GRAD_B, VEC, RUN. What limits it: memory traffic (each pass writes 4..5 maps that the next reads).
  */
 
 #ifndef WIN
@@ -35,66 +43,116 @@
 #define GRAD_B 0
 #endif
 #define HALF (WIN / 2)
+#ifndef VEC
+#define VEC 8       /* pixels per vector: 8 or 16 */
+#endif
+#if VEC == 16
+#define floatV float16
+#define VLOAD vload16
+#define VSTORE vstore16
+#else
+#define floatV float8
+#define VLOAD vload8
+#define VSTORE vstore8
+#endif
+#ifndef RUN
+#define RUN 1       /* vectors per work-item */
+#endif
 /* SSIM_C1, SSIM_C2: -D options from gavatar_cl/constants.py, as every shared constant */
+
+/* row[start .. start + VEC) with 0 for the lanes outside [0, W) (the zero padding) */
+inline floatV load_row(__global const float *row, const int start, const int W)
+{
+    if (start >= 0 && start + VEC <= W) return VLOAD(0, row + start);
+    float t[VEC];
+    for (int j = 0; j < VEC; ++j) {
+        const int x = start + j;
+        t[j] = (x >= 0 && x < W) ? row[x] : 0.f;
+    }
+    return VLOAD(0, t);
+}
+
+/* the first n (1..VEC) lanes of v to p */
+inline void store_row(const floatV v, __global float *p, const int n)
+{
+    if (n >= VEC) { VSTORE(v, 0, p); return; }
+    float t[VEC];
+    VSTORE(v, 0, t);
+    for (int j = 0; j < n; ++j) p[j] = t[j];
+}
 
 __kernel void ssim_hpass(const int W, const int H, __global const float *a,
                          __global const float *b, __constant float *w, __global float *h)
 {
-    const int x = get_global_id(0), y = get_global_id(1), p = get_global_id(2);
-    if (x >= W || y >= H) return;
-    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-    const size_t np = plane * get_global_size(2);
-    float sa = 0.f, sb = 0.f, saa = 0.f, sbb = 0.f, sab = 0.f;
-    for (int k = 0; k < WIN; ++k) {
-        const int xx = x + k - HALF;
-        if (xx < 0 || xx >= W) continue;          /* zero padding */
-        const float va = a[off + xx], vb = b[off + xx], wk = w[k];
-        sa += wk * va;
-        sb += wk * vb;
-        saa += wk * (va * va);
-        sbb += wk * (vb * vb);
-        sab += wk * (va * vb);
+    const int y = get_global_id(1), p = get_global_id(2);
+    if (y >= H) return;
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = (get_global_id(0) * RUN + v) * VEC;
+        if (x0 >= W) return;
+        const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+        const size_t np = plane * get_global_size(2);
+        floatV sa = 0.f, sb = 0.f, saa = 0.f, sbb = 0.f, sab = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const floatV va = load_row(a + off, x0 + k - HALF, W);
+            const floatV vb = load_row(b + off, x0 + k - HALF, W);
+            const floatV wk = (floatV)(w[k]);
+            sa = fma(wk, va, sa);
+            sb = fma(wk, vb, sb);
+            saa = fma(wk, va * va, saa);
+            sbb = fma(wk, vb * vb, sbb);
+            sab = fma(wk, va * vb, sab);
+        }
+        const size_t i = off + x0;
+        const int n = min(VEC, W - x0);
+        store_row(sa, h + i, n);
+        store_row(sb, h + np + i, n);
+        store_row(saa, h + 2 * np + i, n);
+        store_row(sbb, h + 3 * np + i, n);
+        store_row(sab, h + 4 * np + i, n);
     }
-    const size_t i = off + x;
-    h[i] = sa; h[np + i] = sb; h[2 * np + i] = saa; h[3 * np + i] = sbb; h[4 * np + i] = sab;
 }
 
 __kernel void ssim_vpass(const int W, const int H, __global const float *h,
                          __constant float *w, const float inv_count, __global float *m,
                          __global float *coef)
 {
-    const int x = get_global_id(0), y = get_global_id(1), p = get_global_id(2);
-    if (x >= W || y >= H) return;
-    const size_t plane = (size_t)W * H, base = (size_t)p * plane + x;
-    const size_t np = plane * get_global_size(2);
-    float mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
-    for (int k = 0; k < WIN; ++k) {
-        const int yy = y + k - HALF;
-        if (yy < 0 || yy >= H) continue;
-        const size_t j = base + (size_t)yy * W;
-        const float wk = w[k];
-        mu_a += wk * h[j];
-        mu_b += wk * h[np + j];
-        eaa += wk * h[2 * np + j];
-        ebb += wk * h[3 * np + j];
-        eab += wk * h[4 * np + j];
+    const int y = get_global_id(1), p = get_global_id(2);
+    if (y >= H) return;
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = (get_global_id(0) * RUN + v) * VEC;
+        if (x0 >= W) return;
+        const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
+        const size_t np = plane * get_global_size(2);
+        const int n = min(VEC, W - x0);
+        floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const int yy = y + k - HALF;
+            if (yy < 0 || yy >= H) continue;      /* zero padding (the same for all lanes) */
+            const size_t j = base + (size_t)yy * W;
+            const floatV wk = (floatV)(w[k]);
+            mu_a = fma(wk, load_row(h + j, 0, n), mu_a);
+            mu_b = fma(wk, load_row(h + np + j, 0, n), mu_b);
+            eaa = fma(wk, load_row(h + 2 * np + j, 0, n), eaa);
+            ebb = fma(wk, load_row(h + 3 * np + j, 0, n), ebb);
+            eab = fma(wk, load_row(h + 4 * np + j, 0, n), eab);
+        }
+        const floatV a1 = 2.f * mu_a * mu_b + SSIM_C1;
+        const floatV a2 = 2.f * (eab - mu_a * mu_b) + SSIM_C2;
+        const floatV b1 = mu_a * mu_a + mu_b * mu_b + SSIM_C1;
+        const floatV b2 = (eaa - mu_a * mu_a) + (ebb - mu_b * mu_b) + SSIM_C2;
+        const floatV den = b1 * b2;
+        const floatV s = (a1 * a2) / den;
+        const size_t i = base + (size_t)y * W;
+        store_row(s, m + i, n);
+    #if COEF
+        /* d s / d(mu_a, mu_b, E[aa] = E[bb], E[ab]), times 1 / (C H W) of the mean */
+        const floatV r = (1.f / b1 - 1.f / b2) * 2.f * s;
+        store_row(inv_count * (2.f * mu_b * (a2 - a1) / den - mu_a * r), coef + i, n);
+        store_row(inv_count * (2.f * mu_a * (a2 - a1) / den - mu_b * r), coef + np + i, n);
+        store_row(inv_count * (-s / b2), coef + 2 * np + i, n);
+        store_row(inv_count * (2.f * a1 / den), coef + 3 * np + i, n);
+    #endif
     }
-    const float a1 = 2.f * mu_a * mu_b + SSIM_C1;
-    const float a2 = 2.f * (eab - mu_a * mu_b) + SSIM_C2;
-    const float b1 = mu_a * mu_a + mu_b * mu_b + SSIM_C1;
-    const float b2 = (eaa - mu_a * mu_a) + (ebb - mu_b * mu_b) + SSIM_C2;
-    const float den = b1 * b2;
-    const float s = (a1 * a2) / den;
-    const size_t i = base + (size_t)y * W;
-    m[i] = s;
-#if COEF
-    /* d s / d(mu_a, mu_b, E[aa] = E[bb], E[ab]), times 1 / (C H W) of the mean */
-    const float r = (1.f / b1 - 1.f / b2) * 2.f * s;
-    coef[i] = inv_count * (2.f * mu_b * (a2 - a1) / den - mu_a * r);
-    coef[np + i] = inv_count * (2.f * mu_a * (a2 - a1) / den - mu_b * r);
-    coef[2 * np + i] = inv_count * (-s / b2);
-    coef[3 * np + i] = inv_count * (2.f * a1 / den);
-#endif
 }
 
 __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
@@ -121,23 +179,29 @@ __kernel void ssim_mean(const int rows_per_image, const float inv_count,
 __kernel void ssim_hpass_grad(const int W, const int H, __global const float *coef,
                               __constant float *w, __global float *hc)
 {
-    const int x = get_global_id(0), y = get_global_id(1), p = get_global_id(2);
-    if (x >= W || y >= H) return;
-    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-    const size_t np = plane * get_global_size(2);
-    float s0 = 0.f, s1 = 0.f, s2 = 0.f, s3 = 0.f;
-    for (int k = 0; k < WIN; ++k) {
-        const int xx = x + k - HALF;
-        if (xx < 0 || xx >= W) continue;
-        const size_t j = off + xx;
-        const float wk = w[k];
-        s0 += wk * coef[j];
-        s1 += wk * coef[np + j];
-        s2 += wk * coef[2 * np + j];
-        s3 += wk * coef[3 * np + j];
+    const int y = get_global_id(1), p = get_global_id(2);
+    if (y >= H) return;
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = (get_global_id(0) * RUN + v) * VEC;
+        if (x0 >= W) return;
+        const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+        const size_t np = plane * get_global_size(2);
+        floatV s0 = 0.f, s1 = 0.f, s2 = 0.f, s3 = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const int xs = x0 + k - HALF;
+            const floatV wk = (floatV)(w[k]);
+            s0 = fma(wk, load_row(coef + off, xs, W), s0);
+            s1 = fma(wk, load_row(coef + np + off, xs, W), s1);
+            s2 = fma(wk, load_row(coef + 2 * np + off, xs, W), s2);
+            s3 = fma(wk, load_row(coef + 3 * np + off, xs, W), s3);
+        }
+        const size_t i = off + x0;
+        const int n = min(VEC, W - x0);
+        store_row(s0, hc + i, n);
+        store_row(s1, hc + np + i, n);
+        store_row(s2, hc + 2 * np + i, n);
+        store_row(s3, hc + 3 * np + i, n);
     }
-    const size_t i = off + x;
-    hc[i] = s0; hc[np + i] = s1; hc[2 * np + i] = s2; hc[3 * np + i] = s3;
 }
 
 __kernel void ssim_vpass_grad(const int W, const int H, const int C,
@@ -145,25 +209,31 @@ __kernel void ssim_vpass_grad(const int W, const int H, const int C,
                               __global const float *b, __global const float *g,
                               __constant float *w, __global float *da, __global float *db)
 {
-    const int x = get_global_id(0), y = get_global_id(1), p = get_global_id(2);
-    if (x >= W || y >= H) return;
-    const size_t plane = (size_t)W * H, base = (size_t)p * plane + x;
-    const size_t np = plane * get_global_size(2);
-    float v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
-    for (int k = 0; k < WIN; ++k) {
-        const int yy = y + k - HALF;
-        if (yy < 0 || yy >= H) continue;
-        const size_t j = base + (size_t)yy * W;
-        const float wk = w[k];
-        v0 += wk * hc[j];
-        v1 += wk * hc[np + j];
-        v2 += wk * hc[2 * np + j];
-        v3 += wk * hc[3 * np + j];
+    const int y = get_global_id(1), p = get_global_id(2);
+    if (y >= H) return;
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = (get_global_id(0) * RUN + v) * VEC;
+        if (x0 >= W) return;
+        const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
+        const size_t np = plane * get_global_size(2);
+        const int n = min(VEC, W - x0);
+        floatV v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const int yy = y + k - HALF;
+            if (yy < 0 || yy >= H) continue;
+            const size_t j = base + (size_t)yy * W;
+            const floatV wk = (floatV)(w[k]);
+            v0 = fma(wk, load_row(hc + j, 0, n), v0);
+            v1 = fma(wk, load_row(hc + np + j, 0, n), v1);
+            v2 = fma(wk, load_row(hc + 2 * np + j, 0, n), v2);
+            v3 = fma(wk, load_row(hc + 3 * np + j, 0, n), v3);
+        }
+        const size_t i = base + (size_t)y * W;
+        const floatV gi = (floatV)(g[p / C]);
+        const floatV va = load_row(a + i, 0, n), vb = load_row(b + i, 0, n);
+        store_row(gi * (v0 + 2.f * va * v2 + vb * v3), da + i, n);
+    #if GRAD_B
+        store_row(gi * (v1 + 2.f * vb * v2 + va * v3), db + i, n);
+    #endif
     }
-    const size_t i = base + (size_t)y * W;
-    const float gi = g[p / C], va = a[i], vb = b[i];
-    da[i] = gi * (v0 + 2.f * va * v2 + vb * v3);
-#if GRAD_B
-    db[i] = gi * (v1 + 2.f * vb * v2 + va * v3);
-#endif
 }

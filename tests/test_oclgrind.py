@@ -277,9 +277,9 @@ def test_rasterize_partial_gradients(oclgrind, layout, monkeypatch):
 
 @pytest.mark.parametrize("shape", [(1, 1, 7, 5), (1, 2, 13, 17)])
 @pytest.mark.parametrize("grad_b", [False, True])
-def test_ssim(oclgrind, shape, grad_b):
-    """kernels/ssim.cl's five kernels: an image smaller than the window and one that is
-    not (partial work-groups along x in both)."""
+def test_ssim(oclgrind, layout, shape, grad_b):
+    """kernels/ssim.cl's kernels in each layout: an image smaller than the window and one
+    that is not (partial vectors and work-groups along x in both)."""
     oclgrind.run(ssim_tests.test_matches_torch_twin, shape, grad_b)
 
 

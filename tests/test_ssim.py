@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from gavatar_cl.backend import stages
+from gavatar_cl.cl.device import get_runtime
 from gavatar_cl.ops.ssim import ssim as cl_ssim
 from gavatar_cl.reference.ssim import ssim as ref_ssim
 
@@ -56,6 +57,21 @@ def test_bitwise_repeatable():
     for r in runs[1:]:
         for u, v in zip(runs[0], r, strict=True):
             assert torch.equal(u, v)
+
+
+@pytest.mark.parametrize("shape", [(1, 3, 29, 41), (1, 1, 7, 5), (2, 1, 9, 40)])
+def test_layouts_give_the_same_bits(shape, monkeypatch):
+    """The CPU layout (a row per work-item, 16-pixel vectors) and the GPU one (a vector per
+    work-item, 8 pixels) run the same operations per pixel in the same order: equal bits,
+    widths that are not a multiple of either vector included."""
+    a, x = _images(*shape, seed=5)
+    rt = get_runtime()
+    runs = []
+    for cpu in (True, False):
+        monkeypatch.setattr(rt, "is_cpu", cpu)
+        runs.append(_run(cl_ssim, a, x, True))
+    for u, v in zip(*runs, strict=True):
+        assert torch.equal(u, v)
 
 
 def test_identical_images_give_one():

@@ -20,10 +20,26 @@ from gavatar_cl.windows import gauss_window
 STAGE = "ssim"
 
 
+#: Pixels of a row per vector (the kernels' VEC): a CPU's 512-bit SIMD width (PoCL splits
+#: it on narrower CPUs), a GPU's float8.
+VEC_CPU, VEC_GPU = 16, 8
+
+
 def _shape(rt: Runtime, w: int, h: int, p: int):
-    """A 3D launch (x, y, plane) with work-groups along x, sized from the device's limits."""
-    lx = max(1, min(64, rt.max_work_group_size, int(rt.device.max_work_item_sizes[0])))
-    return (round_up(w, lx), h, p), (lx, 1, 1)
+    """The pixel kernels' launch (x in runs of VEC pixels, y, plane) and defines.
+
+    On a CPU one work-item takes a whole row (RUN vectors) in a group of its own: a CPU
+    device pays a dispatch per work-group and does not vectorise across work-items. On a
+    GPU a work-item takes one vector, in groups of up to 256 sized from the device's
+    limits."""
+    if rt.is_cpu:
+        return (1, h, p), (1, 1, 1), {"VEC": VEC_CPU, "RUN": -(-w // VEC_CPU)}
+    xv = -(-w // VEC_GPU)
+    limit = min(256, rt.max_work_group_size)
+    sizes = rt.device.max_work_item_sizes
+    lx = max(1, min(32, xv, limit, int(sizes[0])))
+    ly = max(1, min(limit // lx, h, int(sizes[1])))
+    return (round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1), {"VEC": VEC_GPU, "RUN": 1}
 
 
 class _SSIM(torch.autograd.Function):
@@ -40,8 +56,8 @@ class _SSIM(torch.autograd.Function):
         coef_keep = None
         wts = rt.alloc(4 * window)
         cl.enqueue_copy(rt.queue, wts, gauss_window(window).numpy())
-        var = {"WIN": window, "COEF": int(grad)}
-        gs, ls = _shape(rt, w, h, p)
+        gs, ls, layout = _shape(rt, w, h, p)
+        var = {"WIN": window, "COEF": int(grad), **layout}
         with Transfer(rt) as tr:
             hbuf = rt.alloc(4 * 5 * p * h * w)
             mbuf = rt.alloc(4 * p * h * w)
@@ -73,8 +89,8 @@ class _SSIM(torch.autograd.Function):
         # d/db is d/da with the images' roles swapped: one pass gives both
         da = torch.empty_like(a)
         db = torch.empty_like(b) if need_b else None
-        var = {"WIN": ctx.window, "GRAD_B": int(need_b)}
-        gs, ls = _shape(rt, w, h, p)
+        gs, ls, layout = _shape(rt, w, h, p)
+        var = {"WIN": ctx.window, "GRAD_B": int(need_b), **layout}
         with Transfer(rt) as tr:
             hc = rt.alloc(4 * 4 * p * h * w)
             tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
