@@ -31,7 +31,7 @@ def _run(fn, a, x, grad_b, dtype=torch.float32):
     return s.detach(), a.grad, x.grad
 
 
-@pytest.mark.parametrize("shape", [(2, 3, 29, 41), (1, 1, 7, 5), (1, 3, 64, 64)])
+@pytest.mark.parametrize("shape", [(2, 3, 29, 41), (1, 1, 7, 5), (1, 3, 64, 64), (1, 2, 75, 19)])
 @pytest.mark.parametrize("grad_b", [False, True])
 def test_matches_torch_twin(shape, grad_b):
     """Against the twin in float64: the value to 1e-5, each gradient to 1e-5 of its
