@@ -139,7 +139,15 @@ BWD_MOMENTS = Layout("GM", "NM", (
     ("H", ()), ("HX", ()), ("HY", ()), ("HXX", ()), ("HXY", ()), ("HYY", ()),
     ("COLOR", ("R", "G", "B"))))
 
-LAYOUTS = (SPLAT_RECORD, GRAD_SLOTS, BWD_MOMENTS)
+#: A point as lbs_backward_joints stages it in local memory (lbs.cl), one per work-item of a
+#: tile: G, the incoming gradient dL/dposed; P, the canonical point; DQB, dL/d(blended
+#: quaternion) (read only with rotations). Beside it the kernel stages the point's K joint
+#: indices, K weights and (with rotations) K quaternion signs: LBS_STAGED.width + 3 K floats
+#: of local memory per point.
+LBS_STAGED = Layout("LS", "LS_WIDTH", (
+    ("G", ("X", "Y", "Z")), ("P", ("X", "Y", "Z")), ("DQB", ("W", "X", "Y", "Z"))))
+
+LAYOUTS = (SPLAT_RECORD, GRAD_SLOTS, BWD_MOMENTS, LBS_STAGED)
 
 
 # -- the kernels' view ---------------------------------------------------------------------

@@ -194,8 +194,7 @@ __kernel void lbs_backward_points(__global const float* restrict pts,
 #endif
 }
 
-/* Per staged point: g (3), p (3), dqb (4). */
-#define STAGE_F 10
+/* Per staged point: the LS_* layout of gavatar_cl/constants.py (LBS_STAGED): g, p, dqb. */
 
 __kernel __attribute__((reqd_work_group_size(NC, ROWS, 1)))
 void lbs_backward_joints(__global const float* restrict pts,
@@ -207,7 +206,7 @@ void lbs_backward_joints(__global const float* restrict pts,
                          __global float* restrict partial,
                          const int N, const int J, const int B, const int chunk,
                          __local float* acc) {
-    __local float sf[ROWS][NC][STAGE_F];
+    __local float sf[ROWS][NC][LS_WIDTH];
     __local float sw[ROWS][NC][K];
 #if ROT
     __local float ss[ROWS][NC][K];
@@ -233,11 +232,12 @@ void lbs_backward_joints(__global const float* restrict pts,
         if (n < N) {
             const float3 g = vload3((size_t)b * N + n, gout);
             const float3 p = vload3(n, pts);
-            sf[r][c][0] = g.x; sf[r][c][1] = g.y; sf[r][c][2] = g.z;
-            sf[r][c][3] = p.x; sf[r][c][4] = p.y; sf[r][c][5] = p.z;
+            sf[r][c][LS_G_X] = g.x; sf[r][c][LS_G_Y] = g.y; sf[r][c][LS_G_Z] = g.z;
+            sf[r][c][LS_P_X] = p.x; sf[r][c][LS_P_Y] = p.y; sf[r][c][LS_P_Z] = p.z;
 #if ROT
             const float4 da = vload4((size_t)b * N + n, dqb);
-            sf[r][c][6] = da.x; sf[r][c][7] = da.y; sf[r][c][8] = da.z; sf[r][c][9] = da.w;
+            sf[r][c][LS_DQB_W] = da.x; sf[r][c][LS_DQB_X] = da.y;
+            sf[r][c][LS_DQB_Y] = da.z; sf[r][c][LS_DQB_Z] = da.w;
             const __global float* Qb = jq + (size_t)b * J * 4;
             float4 q0 = (float4)(0.0f);
 #endif
@@ -259,19 +259,19 @@ void lbs_backward_joints(__global const float* restrict pts,
                 ss[r][c][k] = 1.0f;
 #endif
             }
-            for (int i = 0; i < STAGE_F; ++i) sf[r][c][i] = 0.0f;
+            for (int i = 0; i < LS_WIDTH; ++i) sf[r][c][i] = 0.0f;
         }
         barrier(CLK_LOCAL_MEM_FENCE);
         for (int e = 0; e < NC; ++e) {
 #if ROT
             if (c >= 12) {
-                const float f = sf[r][e][6 + (c - 12)];
+                const float f = sf[r][e][LS_DQB + (c - 12)];
                 for (int k = 0; k < K; ++k)
                     my[sj[r][e][k] * NC + c] += (sw[r][e][k] * ss[r][e][k]) * f;
                 continue;
             }
 #endif
-            const float f = sf[r][e][row] * (col == 3 ? 1.0f : sf[r][e][3 + col]);
+            const float f = sf[r][e][LS_G + row] * (col == 3 ? 1.0f : sf[r][e][LS_P + col]);
             for (int k = 0; k < K; ++k) my[sj[r][e][k] * NC + c] += sw[r][e][k] * f;
         }
     }

@@ -17,6 +17,7 @@ from gavatar_cl.checks import validate_lbs_inputs
 from gavatar_cl.cl.bridge import Transfer, i32, round_up
 from gavatar_cl.cl.device import Runtime, get_runtime
 from gavatar_cl.cl.staging import staged
+from gavatar_cl.constants import LBS_STAGED
 from gavatar_cl.quaternions import matrix_to_quat
 
 STAGE = "lbs"
@@ -40,7 +41,8 @@ def _joint_layout(rt: Runtime, n: int, b: int, j: int, k: int, nc: int) -> tuple
     rows = _rows_for(rt, nc)
 
     def local_bytes(r: int) -> int:
-        return 4 * r * (j * nc + nc * (10 + 3 * k))
+        # the joint accumulators, and per point its staged record, K indices, weights, signs
+        return 4 * r * (j * nc + nc * (LBS_STAGED.width + 3 * k))
 
     while rows > 1 and local_bytes(rows) > rt.local_mem_size:
         rows -= 1
