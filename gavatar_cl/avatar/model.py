@@ -100,12 +100,17 @@ class PointMLP(nn.Module):
         self.head = nn.Linear(width, d_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` [..., d_in] -> [..., d_out]."""
+        lead = x.shape[:-1]
+        # as rows of one matrix: a linear layer's backward on [B, M, C] copies its
+        # activations and gradients (bench/train_ab.py); on [B M, C] it does not
+        x = x.reshape(-1, x.shape[-1])
         h = x
         for i, layer in enumerate(self.layers):
             if i == self.skip:
                 h = torch.cat([h, x], -1)
             h = layer(h).relu_()  # in place: the same values, one tensor fewer per layer
-        return self.head(h)
+        return self.head(h).view(*lead, -1)
 
 
 def _bilinear_taps(uv: torch.Tensor, res: int) -> tuple[torch.Tensor, torch.Tensor]:
