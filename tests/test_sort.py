@@ -172,6 +172,69 @@ def test_cpu_shape_with_separate_scan(monkeypatch):
     _check(_keys(3, 20, torch.int32), _positions(3))
 
 
+# -- the CPU plans: split (top digit, then buckets) and plain LSD ------------------------
+
+def test_cpu_plan_is_split_and_layout_says_so():
+    rt = get_runtime()
+    lay = sort_mod.layout(1 << 20, 42, rt)
+    assert lay["scheme"].startswith("split")
+    assert (lay["radix_bits"], lay["buckets"], lay["bucket_passes"]) == (11, 2048, 4)
+    one_pass = sort_mod.layout(1 << 20, 9, rt)  # one digit: plain LSD, one pass
+    assert one_pass["scheme"].startswith("LSD") and one_pass["passes"] == 1
+
+
+@pytest.mark.parametrize("split", [True, False])
+@pytest.mark.parametrize("n,bits,dtype", [(1, 42, torch.int64), (2047, 42, torch.int64),
+                                          (262_147, 42, torch.int64), (99_991, 12, torch.int64),
+                                          (30_001, 64, torch.int64), (30_001, 19, torch.int32),
+                                          (30_001, 32, torch.int32)])
+def test_split_and_lsd_plans(monkeypatch, split, n, bits, dtype):
+    """Both CPU plans, odd sizes, keys using exactly ``bits`` bits (12: one bucket pass of
+    1 bit; 64: seven of 8 bits; 42: four, an even count; 19 on 32-bit keys: one)."""
+    monkeypatch.setattr(sort_mod, "_SPLIT", split)
+    values = torch.randint(-(1 << 31), 1 << 31, (n,), dtype=torch.int32, generator=GEN)
+    _check(_keys(n, bits, dtype), values)
+    _check(_keys(n, bits, dtype), values, key_bits=64 if dtype == torch.int64 else 32)
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_skewed_and_constant_fields(monkeypatch, split):
+    """Buckets of every size: one holding most pairs (top digit constant), buckets whose low
+    bits are constant (every bucket pass skipped), all-equal keys, a few distinct keys, and
+    keys whose only varying bits are the top digit's (bucket passes all trivial)."""
+    monkeypatch.setattr(sort_mod, "_SPLIT", split)
+    n = 120_007
+    rng = np.random.default_rng(5)
+    low = rng.integers(0, 1 << 31, size=n, dtype=np.int64)
+    top = np.where(rng.random(n) < 0.9, 5, rng.integers(0, 1 << 11, size=n)).astype(np.int64)
+    cases = [torch.from_numpy(top << 31 | low),           # one bucket with 90 % of the pairs
+             torch.from_numpy(top << 31 | 12345),          # low bits constant
+             torch.from_numpy(rng.integers(0, 2048, size=n, dtype=np.int64) << 31),
+             torch.full((n,), (1 << 41) + 7, dtype=torch.int64),
+             torch.from_numpy(rng.integers(0, 3, size=n, dtype=np.int64) * (1 << 40) + 9)]
+    for keys in cases:
+        _check(keys, _positions(n))
+        _check(keys, _positions(n), key_bits=42)
+
+
+def test_split_in_place_mode():
+    """sort_pairs without out buffers by the split plan: the result is in the scratch pair it
+    returns, the inputs are ping-pong space."""
+    rt = get_runtime()
+    n = 50_003
+    keys = _keys(n, 42)
+    kc, vc = keys.clone(), _positions(n)
+    out_k = np.empty(n, np.int64)
+    out_v = np.empty(n, np.int32)
+    with Transfer(rt) as tr:
+        rk, rv = sort_pairs(tr, tr.output(kc), tr.output(vc), n, 42, key64=True)
+        cl.enqueue_copy(rt.queue, out_k, rk)
+        cl.enqueue_copy(rt.queue, out_v, rv)
+    order = np.argsort(_unsigned(keys), kind="stable")
+    np.testing.assert_array_equal(out_v, order.astype(np.int32))
+    np.testing.assert_array_equal(out_k, keys.numpy()[order])
+
+
 # -- scan ------------------------------------------------------------------------------
 
 def _cumsum_excl(t: torch.Tensor) -> torch.Tensor:

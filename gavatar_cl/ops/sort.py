@@ -42,15 +42,26 @@ _BLOCK_GPU = 256
 _MAX_BLOCKS_PER_CU_GPU = 512
 
 
-def _kernel(rt: Runtime, name: str, defines: dict, num_buffers: int) -> cl.Kernel:
+# Split plan (CPU): one pass on the top digit groups the pairs into 2^radix_bits buckets,
+# then kernels/sort_bucket.cl sorts each bucket by the low bits in cache, in passes of this
+# width. On PoCL here the LSD scatter costs ~6-8 ns a pair per pass however its writes are
+# grouped (8-bit digits or line-sized write-combining buffers did not help): each output
+# line is a DRAM miss. The split plan pays that once instead of once per pass.
+_SPLIT = True
+_SPLIT_LOCAL_BITS = 8
+_BUCKET_GROUP = 64  # work-items per group in the bucket sort (PoCL: one loop per group)
+
+
+def _kernel(rt: Runtime, name: str, defines: dict, num_buffers: int, num_uints: int = 5,
+            stage: str = STAGE) -> cl.Kernel:
     """``rt.kernel`` with its scalar argument types declared (all uint after the buffers).
 
     pyopencl then packs the scalars directly; without the declaration it inspects each one,
     which costs ~20 us per launch, as much as PoCL's own launch overhead.
     """
-    k = rt.kernel(STAGE, name, defines)
+    k = rt.kernel(stage, name, defines)
     if not getattr(k, "_gavatar_typed", False):
-        k.set_scalar_arg_dtypes([None] * num_buffers + [np.uint32] * 5)
+        k.set_scalar_arg_dtypes([None] * num_buffers + [np.uint32] * num_uints)
         k._gavatar_typed = True
     return k
 
@@ -81,15 +92,35 @@ def layout(n: int, key_bits: int, rt: Runtime | None = None) -> dict:
     ran)."""
     rt = rt or get_runtime()
     radix_bits, steps, num_blocks, block_size = _plan(rt, max(int(n), 1), int(key_bits))
+    kind = "CPU" if rt.is_cpu else "GPU"
+    if _use_split(rt, len(steps)):
+        low_bits = int(key_bits) - radix_bits
+        local_passes = -(-low_bits // _SPLIT_LOCAL_BITS)
+        return {"scheme": "split: one reduce-then-scan radix pass on the top digit (per-block "
+                          "digit histograms, an exclusive scan of the digit-major matrix, a "
+                          "stable scatter per block) makes 2^radix_bits buckets, then one "
+                          "work-item per bucket sorts it by the low bits with LSD passes in "
+                          "cache; no forward-progress guarantee needed",
+                "device_kind": kind, "radix_bits": radix_bits, "passes": 1,
+                "blocks": num_blocks, "block_size": block_size, "scan": "a separate scan launch",
+                "buckets": 1 << radix_bits, "bucket_passes": local_passes,
+                "bucket_radix_bits": _SPLIT_LOCAL_BITS, "launches": 4}
     in_scatter = (1 << radix_bits) * num_blocks <= _SCAN_IN_SCATTER_MAX
     return {"scheme": "LSD radix, reduce-then-scan (per-block digit histograms, an exclusive "
                       "scan of the digit-major matrix, a stable scatter per block; no "
                       "forward-progress guarantee needed)",
-            "device_kind": "CPU" if rt.is_cpu else "GPU", "radix_bits": radix_bits,
+            "device_kind": kind, "radix_bits": radix_bits,
             "passes": len(steps), "blocks": num_blocks, "block_size": block_size,
             "scan": "inside the scatter (each block scans the small matrix)" if in_scatter
             else "a separate scan launch",
-            "launches_per_pass": 2 if in_scatter else 3}
+            "launches": len(steps) * (2 if in_scatter else 3)}
+
+
+def _use_split(rt: Runtime, passes: int) -> bool:
+    """The split plan where plain LSD would take more than one pass, on CPU devices: a GPU's
+    bucket sort would want a work-group per bucket (one work-item walking a bucket leaves
+    its lanes idle), which kernels/sort_bucket.cl does not do."""
+    return _SPLIT and rt.is_cpu and passes > 1
 
 
 def sort_pairs(
@@ -134,6 +165,9 @@ def sort_pairs(
         return (out_keys, out_vals) if separate_out else (keys_buf, vals_buf)
 
     radix_bits, steps, num_blocks, block_size = _plan(rt, n, key_bits)
+    if _use_split(rt, len(steps)):
+        return _split_sort(tr, keys_buf, vals_buf, n, key_bits, key64, out_keys, out_vals,
+                           radix_bits, num_blocks, block_size)
     hist_len = (1 << radix_bits) * num_blocks
     scan_in_scatter = hist_len <= _SCAN_IN_SCATTER_MAX
     defines = {"KEY64": int(bool(key64)), "RADIX_BITS": radix_bits,
@@ -179,6 +213,43 @@ def sort_pairs(
                   un, ubs, unb, ush, umask)
         src = dst
     return src
+
+
+def _split_sort(tr: Transfer, keys_buf, vals_buf, n: int, key_bits: int, key64: bool,
+                out_keys, out_vals, radix_bits: int, num_blocks: int, block_size: int) -> tuple:
+    """``sort_pairs`` by the split plan: a radix pass on the top ``radix_bits`` bits of the
+    key into buckets, then every bucket sorted by the low bits (kernels/sort_bucket.cl)."""
+    rt = tr.rt
+    ksize = 8 if key64 else 4
+    low_bits = key_bits - radix_bits
+    num_buckets = 1 << radix_bits
+    hist_len = num_buckets * num_blocks
+    defines = {"KEY64": int(bool(key64)), "RADIX_BITS": radix_bits, "SCAN_IN_SCATTER": 0}
+    k_hist = _kernel(rt, "radix_hist", defines, 2)
+    k_scatter = _kernel(rt, "radix_scatter", defines, 5)
+    k_bucket = _kernel(rt, "radix_bucket_sort",
+                       {"KEY64": int(bool(key64)), "LOCAL_BITS": _SPLIT_LOCAL_BITS,
+                        "LOCAL_PASSES": -(-low_bits // _SPLIT_LOCAL_BITS)},
+                       5, 4, stage="sort_bucket")
+    hist = rt.alloc(4 * hist_len)
+    scratch = (rt.alloc(n * ksize), rt.alloc(n * 4))
+    # The split pass writes the buckets where the result is wanted; the bucket sort uses
+    # the other pair (same indices) as ping-pong space and ends in the first.
+    if out_keys is not None:
+        data, tmp = (out_keys, out_vals), scratch
+    else:
+        data, tmp = scratch, (keys_buf, vals_buf)
+    un, ubs, unb = np.uint32(n), np.uint32(block_size), np.uint32(num_blocks)
+    ush, umask = np.uint32(low_bits), np.uint32(num_buckets - 1)
+    tr.launch(STAGE, k_hist, (num_blocks,), (1,), keys_buf, hist, un, ubs, unb, ush, umask)
+    exclusive_scan(tr, hist, hist, hist_len)
+    tr.launch(STAGE, k_scatter, (num_blocks,), (1,), keys_buf, vals_buf, data[0], data[1],
+              hist, un, ubs, unb, ush, umask)
+    wg = min(_BUCKET_GROUP, k_bucket.get_work_group_info(
+        cl.kernel_work_group_info.WORK_GROUP_SIZE, rt.device))
+    tr.launch(STAGE, k_bucket, (-(-num_buckets // wg) * wg,), (wg,), data[0], data[1],
+              tmp[0], tmp[1], hist, un, unb, np.uint32(num_buckets), np.uint32(low_bits))
+    return data
 
 
 @staged
