@@ -59,13 +59,25 @@ def fps_section(d: dict) -> list[str]:
 
 
 def sort_section(d: dict) -> list[str]:
-    out = [f"`python bench/sort.py` ({d['n']} pairs, {d['bits']}-bit keys, median of "
-           f"{d['repeat']}):", ""] + tables.SORT.markdown(d)
-    lay = d.get("layout")
-    if lay:
-        out += ["", f"Our sort's layout: {lay['scheme']}; here {lay['passes']} passes of "
-                f"{lay['radix_bits']} bits, {lay['blocks']} blocks ({lay['device_kind']} plan)."]
+    sizes = d.get("sizes", [d["n"]])
+    load = d.get("load_average")
+    out = [f"`python bench/sort.py` ({' and '.join(map(str, sizes))} pairs, {d['bits']}-bit "
+           f"keys, median of {d['repeat']}"
+           + (f"; load average {load[0]:.2f}" if load else "") + "):", ""]
+    out += tables.SORT.markdown(d)
+    for n, lay in d.get("layouts", {str(d["n"]): d["layout"]} if "layout" in d else {}).items():
+        out += ["", f"Our sort's layout at {n} pairs: {describe_sort_layout(lay)}."]
     return out
+
+
+def describe_sort_layout(lay: dict) -> str:
+    if "buckets" in lay:
+        return (f"{lay['scheme']}; here 1 pass of {lay['radix_bits']} bits into "
+                f"{lay['buckets']} buckets ({lay['blocks']} blocks), then "
+                f"{lay['bucket_passes']} passes of {lay['bucket_radix_bits']} bits in each "
+                f"bucket ({lay['device_kind']} plan)")
+    return (f"{lay['scheme']}; here {lay['passes']} passes of {lay['radix_bits']} bits, "
+            f"{lay['blocks']} blocks ({lay['device_kind']} plan)")
 
 
 def skin_section(d: dict) -> list[str]:

@@ -133,14 +133,15 @@ FPS_AVATAR = Table(
 # --- bench/sort.py, bench/skin.py -------------------------------------------------------
 
 SORT = Table(
-    [Col("sort", "name", left=True), Col("Mkeys/s", "mkeys_per_s", "{:.1f}"),
+    [Col("sort", "name", left=True), Col("pairs", "n"), Col("Mkeys/s", "mkeys_per_s", "{:.1f}"),
      Col("best Mkeys/s", "best_mkeys_per_s", "{:.1f}", "best", only="text"),
      Col("ms", lambda r: 1e3 * r["median_s"], "{:.1f}"),
-     Col("vs torch.sort", "ratio_vs_torch", "{:.2f}x"),
+     Col("vs torch.sort", "ratio_vs_torch", "{:.2f}x"), Col("vs", "vs", only="text"),
      Col("check", lambda r: "ok" if r["correct"] else "WRONG", only="text")],
     rows=lambda d: [Raw([n, f"skipped: {r['skipped']}"]) if "skipped" in r else {"name": n, **r}
                     for n, r in d["results"].items()],
-    note="(median; best: the fastest run; check: equal to torch's stable sort)")
+    note="(median; best: the fastest run; vs torch.sort: against the torch row with the "
+    "same kind of outputs, fresh or reused (out=); check: equal to torch's stable sort)")
 
 SSIM = Table(
     [Col("pass", "mode", left=True),

@@ -233,6 +233,7 @@ def test_sort_and_scan(oclgrind, layout, monkeypatch):
         monkeypatch.setattr(sort_mod, "_BLOCK_GPU", 32)  # many blocks from few keys
     else:
         monkeypatch.setattr(sort_mod, "_MIN_BLOCK_CPU", 1000)  # two blocks
+    monkeypatch.setattr(sort_mod, "_SPLIT", False)  # plain LSD here; the split plan below
     oclgrind.run(_sort_case, sort_tests._keys(600, 32, torch.int32))
     oclgrind.run(_sort_case, sort_tests._keys(500, 64), 64)
     keys = sort_tests._keys(3000, 42)
@@ -246,6 +247,31 @@ def test_sort_and_scan(oclgrind, layout, monkeypatch):
         t = torch.randint(-100, 100, (m,), dtype=torch.int32, generator=gen)
         out = oclgrind.run(exclusive_scan_tensor, t)
         assert torch.equal(out, sort_tests._cumsum_excl(t))
+
+
+def test_split_sort(oclgrind, layout, monkeypatch):
+    """The split plan (a radix pass on the top digit, then kernels/sort_bucket.cl per
+    bucket), forced on small sizes: 4-bit and 8-bit splits, 2 blocks, buckets of every size
+    (empty, one pair, ties, one holding most pairs), an odd bucket-pass count (64-bit keys:
+    60 low bits, 8 passes... 32-bit: 3) and skipped passes (equal low bits)."""
+    monkeypatch.setattr(sort_mod, "_SPLIT", layout == "cpu")  # the GPU layout: forced below
+    monkeypatch.setattr(sort_mod, "_MIN_SPLIT_N", 2)
+    monkeypatch.setattr(sort_mod, "_MIN_BUCKET", 8)
+    monkeypatch.setattr(sort_mod, "_MIN_BLOCK_CPU", 1000)
+    if layout == "gpu":
+        monkeypatch.setattr(sort_mod, "_BLOCK_GPU", 256)
+        real = sort_mod._split_bits
+        monkeypatch.setattr(sort_mod, "_split_bits",
+                            lambda rt, n, p, rb, split=None: real(rt, n, p, rb, True))
+    rt = oclgrind.rt
+    keys = sort_tests._keys(2500, 42)
+    keys[::3] = keys[11]  # one big bucket, ties
+    assert sort_mod.layout(keys.numel(), 42, rt)["buckets"] == 256
+    oclgrind.run(_sort_case, keys)
+    oclgrind.run(_sort_case, sort_tests._keys(100, 64), 64)  # 4-bit split, 8 passes
+    oclgrind.run(_sort_case, sort_tests._keys(700, 32, torch.int32))
+    oclgrind.run(_sort_case, torch.full((300,), 5 << 30, dtype=torch.int64) + torch.arange(300)
+                 .to(torch.int64) % 7 * (1 << 38), 42)
 
 
 # -- blend -------------------------------------------------------------------------------

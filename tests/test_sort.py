@@ -179,8 +179,11 @@ def test_cpu_plan_is_split_and_layout_says_so():
     lay = sort_mod.layout(1 << 20, 42, rt)
     assert lay["scheme"].startswith("split")
     assert (lay["radix_bits"], lay["buckets"], lay["bucket_passes"]) == (11, 2048, 4)
-    one_pass = sort_mod.layout(1 << 20, 9, rt)  # one digit: plain LSD, one pass
-    assert one_pass["scheme"].startswith("LSD") and one_pass["passes"] == 1
+    mid = sort_mod.layout(100_000, 42, rt)  # buckets of >= 256 pairs: an 8-bit split
+    assert (mid["radix_bits"], mid["bucket_passes"]) == (8, 5)
+    for n, bits in ((1 << 20, 9), (1000, 42)):  # one digit, or too few pairs: plain LSD
+        assert sort_mod.layout(n, bits, rt)["scheme"].startswith("LSD")
+    assert sort_mod.layout(1 << 20, 42, rt, split=False)["scheme"].startswith("LSD")
 
 
 @pytest.mark.parametrize("split", [True, False])
@@ -192,6 +195,8 @@ def test_split_and_lsd_plans(monkeypatch, split, n, bits, dtype):
     """Both CPU plans, odd sizes, keys using exactly ``bits`` bits (12: one bucket pass of
     1 bit; 64: seven of 8 bits; 42: four, an even count; 19 on 32-bit keys: one)."""
     monkeypatch.setattr(sort_mod, "_SPLIT", split)
+    monkeypatch.setattr(sort_mod, "_MIN_SPLIT_N", 2)  # small sizes by the split plan too
+    monkeypatch.setattr(sort_mod, "_MIN_BUCKET", 1)
     values = torch.randint(-(1 << 31), 1 << 31, (n,), dtype=torch.int32, generator=GEN)
     _check(_keys(n, bits, dtype), values)
     _check(_keys(n, bits, dtype), values, key_bits=64 if dtype == torch.int64 else 32)

@@ -59,8 +59,9 @@ def bin_gaussians(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tens
             dkeys, ids = rt.alloc(4 * v), rt.alloc(4 * v)
             tr.launch("bin", rt.kernel("bin", "compact_depth"), (n,), None, i32(n), b_tiles,
                       pos, b_depth, dkeys, ids)
-            # positive floats: the sign bit is always 0, so 31 bits order the depths
-            dkeys, ids = sort_pairs(tr, dkeys, ids, v, 31, key64=False)
+            # positive floats: the sign bit is always 0, so 31 bits order the depths. Their
+            # top bits (the exponent) take few values in a scene: plain LSD, not buckets.
+            dkeys, ids = sort_pairs(tr, dkeys, ids, v, 31, key64=False, split=False)
             counts, offs = rt.alloc(4 * v), rt.alloc(4 * v)
             tr.launch("bin", rt.kernel("bin", "gather_counts"), (v,), None, i32(v), ids,
                       b_tiles, counts)

@@ -42,13 +42,18 @@ _BLOCK_GPU = 256
 _MAX_BLOCKS_PER_CU_GPU = 512
 
 
-# Split plan (CPU): one pass on the top digit groups the pairs into 2^radix_bits buckets,
+# Split plan (CPU): one pass on the top digit groups the pairs into 2^split_bits buckets,
 # then kernels/sort_bucket.cl sorts each bucket by the low bits in cache, in passes of this
 # width. On PoCL here the LSD scatter costs ~6-8 ns a pair per pass however its writes are
 # grouped (8-bit digits or line-sized write-combining buffers did not help): each output
 # line is a DRAM miss. The split plan pays that once instead of once per pass.
 _SPLIT = True
 _SPLIT_LOCAL_BITS = 8
+# The split digit is the widest of _RADIX_WIDTHS (up to the plan's) leaving buckets of at
+# least _MIN_BUCKET pairs on average: a bucket's passes also walk 2^_SPLIT_LOCAL_BITS
+# counters each. Below _MIN_SPLIT_N pairs plain LSD is as quick (launches dominate).
+_MIN_BUCKET = 256
+_MIN_SPLIT_N = 1 << 15
 _BUCKET_GROUP = 64  # work-items per group in the bucket sort (PoCL: one loop per group)
 
 
@@ -86,24 +91,26 @@ def _plan(rt: Runtime, n: int, key_bits: int) -> tuple[int, list[tuple[int, int]
     return radix_bits, steps, num_blocks, block_size
 
 
-def layout(n: int, key_bits: int, rt: Runtime | None = None) -> dict:
-    """How ``sort_pairs`` sorts ``n`` pairs of ``key_bits``-bit keys on ``rt``'s device: the
-    scheme, digit width, passes and blocks (what bench/sort.py reports as the layout that
-    ran)."""
+def layout(n: int, key_bits: int, rt: Runtime | None = None,
+           split: bool | None = None) -> dict:
+    """How ``sort_pairs`` sorts ``n`` pairs of ``key_bits``-bit keys on ``rt``'s device
+    (``split`` as given to it): the scheme, digit width, passes and blocks (what
+    bench/sort.py reports as the layout that ran)."""
     rt = rt or get_runtime()
     radix_bits, steps, num_blocks, block_size = _plan(rt, max(int(n), 1), int(key_bits))
     kind = "CPU" if rt.is_cpu else "GPU"
-    if _use_split(rt, len(steps)):
-        low_bits = int(key_bits) - radix_bits
+    split_bits = _split_bits(rt, int(n), len(steps), radix_bits, split)
+    if split_bits:
+        low_bits = int(key_bits) - split_bits
         local_passes = -(-low_bits // _SPLIT_LOCAL_BITS)
         return {"scheme": "split: one reduce-then-scan radix pass on the top digit (per-block "
                           "digit histograms, an exclusive scan of the digit-major matrix, a "
                           "stable scatter per block) makes 2^radix_bits buckets, then one "
                           "work-item per bucket sorts it by the low bits with LSD passes in "
                           "cache; no forward-progress guarantee needed",
-                "device_kind": kind, "radix_bits": radix_bits, "passes": 1,
+                "device_kind": kind, "radix_bits": split_bits, "passes": 1,
                 "blocks": num_blocks, "block_size": block_size, "scan": "a separate scan launch",
-                "buckets": 1 << radix_bits, "bucket_passes": local_passes,
+                "buckets": 1 << split_bits, "bucket_passes": local_passes,
                 "bucket_radix_bits": _SPLIT_LOCAL_BITS, "launches": 4}
     in_scatter = (1 << radix_bits) * num_blocks <= _SCAN_IN_SCATTER_MAX
     return {"scheme": "LSD radix, reduce-then-scan (per-block digit histograms, an exclusive "
@@ -116,11 +123,18 @@ def layout(n: int, key_bits: int, rt: Runtime | None = None) -> dict:
             "launches": len(steps) * (2 if in_scatter else 3)}
 
 
-def _use_split(rt: Runtime, passes: int) -> bool:
-    """The split plan where plain LSD would take more than one pass, on CPU devices: a GPU's
-    bucket sort would want a work-group per bucket (one work-item walking a bucket leaves
-    its lanes idle), which kernels/sort_bucket.cl does not do."""
-    return _SPLIT and rt.is_cpu and passes > 1
+def _split_bits(rt: Runtime, n: int, passes: int, radix_bits: int,
+                split: bool | None = None) -> int:
+    """The split plan's top-digit width, or 0 for plain LSD. Split only where LSD would take
+    more than one pass and the buckets are big enough; ``split=None`` picks it on CPU
+    devices only: kernels/sort_bucket.cl gives each bucket one work-item, which would leave
+    a GPU's lanes idle (a GPU wants a work-group per bucket)."""
+    if passes <= 1 or split is False:
+        return 0
+    if not split and not (_SPLIT and rt.is_cpu and n >= _MIN_SPLIT_N):
+        return 0
+    return max((w for w in _RADIX_WIDTHS if w <= radix_bits and n >> w >= _MIN_BUCKET),
+               default=0)
 
 
 def sort_pairs(
@@ -132,6 +146,7 @@ def sort_pairs(
     key64: bool,
     out_keys=None,
     out_vals=None,
+    split: bool | None = None,
 ) -> tuple:
     """Enqueue a stable sort of ``n`` pairs by the low ``key_bits`` bits of the keys.
 
@@ -142,6 +157,10 @@ def sort_pairs(
     Without ``out_keys``/``out_vals`` the input buffers are ping-pong space (their contents
     are lost) and the result is in them or in a scratch pair this call allocates. With both
     given, the inputs are left untouched and the result is always in the out buffers.
+    ``split``: sort by the split plan (a radix pass on the top digit, then each bucket sorted
+    in cache; see ``_SPLIT``) or by plain LSD passes; ``None`` lets the device decide (split
+    on CPUs). Keys whose top digit takes few values (floats of a narrow range: their top
+    bits are the exponent) make few big buckets, sorted each by one work-item: pass False.
     No host sync: everything is enqueued on ``tr``'s queue. (Scratch goes back to the pool
     when this returns, before the kernels ran: safe, as the queue is in order.)
     """
@@ -165,9 +184,10 @@ def sort_pairs(
         return (out_keys, out_vals) if separate_out else (keys_buf, vals_buf)
 
     radix_bits, steps, num_blocks, block_size = _plan(rt, n, key_bits)
-    if _use_split(rt, len(steps)):
+    split_bits = _split_bits(rt, n, len(steps), radix_bits, split)
+    if split_bits:
         return _split_sort(tr, keys_buf, vals_buf, n, key_bits, key64, out_keys, out_vals,
-                           radix_bits, num_blocks, block_size)
+                           split_bits, num_blocks, block_size)
     hist_len = (1 << radix_bits) * num_blocks
     scan_in_scatter = hist_len <= _SCAN_IN_SCATTER_MAX
     defines = {"KEY64": int(bool(key64)), "RADIX_BITS": radix_bits,
@@ -216,9 +236,10 @@ def sort_pairs(
 
 
 def _split_sort(tr: Transfer, keys_buf, vals_buf, n: int, key_bits: int, key64: bool,
-                out_keys, out_vals, radix_bits: int, num_blocks: int, block_size: int) -> tuple:
-    """``sort_pairs`` by the split plan: a radix pass on the top ``radix_bits`` bits of the
+                out_keys, out_vals, split_bits: int, num_blocks: int, block_size: int) -> tuple:
+    """``sort_pairs`` by the split plan: a radix pass on the top ``split_bits`` bits of the
     key into buckets, then every bucket sorted by the low bits (kernels/sort_bucket.cl)."""
+    radix_bits = split_bits
     rt = tr.rt
     ksize = 8 if key64 else 4
     low_bits = key_bits - radix_bits
