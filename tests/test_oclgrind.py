@@ -252,11 +252,12 @@ def test_sort_and_scan(oclgrind, layout, monkeypatch):
 def test_split_sort(oclgrind, layout, monkeypatch):
     """The split plan (a radix pass on the top digit, then kernels/sort_bucket.cl per
     bucket), forced on small sizes: 4-bit and 8-bit splits, 2 blocks, buckets of every size
-    (empty, one pair, ties, one holding most pairs), an odd bucket-pass count (64-bit keys:
-    60 low bits, 8 passes... 32-bit: 3) and skipped passes (equal low bits)."""
+    (empty, one pair, ties, one holding most pairs), odd and even bucket-pass counts
+    (42 bits after an 8-bit split: 5 passes; 64 after a 4-bit one: 8) and skipped passes
+    (equal low bits)."""
     monkeypatch.setattr(sort_mod, "_SPLIT", layout == "cpu")  # the GPU layout: forced below
     monkeypatch.setattr(sort_mod, "_MIN_SPLIT_N", 2)
-    monkeypatch.setattr(sort_mod, "_MIN_BUCKET", 8)
+    monkeypatch.setattr(sort_mod, "_MIN_BUCKET", 4)
     monkeypatch.setattr(sort_mod, "_MIN_BLOCK_CPU", 1000)
     if layout == "gpu":
         monkeypatch.setattr(sort_mod, "_BLOCK_GPU", 256)
@@ -266,7 +267,8 @@ def test_split_sort(oclgrind, layout, monkeypatch):
     rt = oclgrind.rt
     keys = sort_tests._keys(2500, 42)
     keys[::3] = keys[11]  # one big bucket, ties
-    assert sort_mod.layout(keys.numel(), 42, rt)["buckets"] == 256
+    assert sort_mod.layout(keys.numel(), 42, rt)["bucket_passes"] == 5
+    assert sort_mod.layout(100, 64, rt)["bucket_passes"] == 8
     oclgrind.run(_sort_case, keys)
     oclgrind.run(_sort_case, sort_tests._keys(100, 64), 64)  # 4-bit split, 8 passes
     oclgrind.run(_sort_case, sort_tests._keys(700, 32, torch.int32))
