@@ -46,6 +46,20 @@ typedef ulong sort_key_t;
 typedef uint sort_key_t;
 #endif
 
+/* One stable counting-sort pass of [begin, end) from src to dst; first[] holds each digit's
+ * first slot and is advanced. */
+static void bucket_pass(__global const sort_key_t *sk, __global const uint *sv,
+                        __global sort_key_t *dk, __global uint *dv, uint begin, uint end,
+                        uint shift, uint mask, uint *first)
+{
+    for (uint i = begin; i < end; ++i) {
+        sort_key_t k = sk[i];
+        uint q = first[(uint)(k >> shift) & mask]++;
+        dk[q] = k;
+        dv[q] = sv[i];
+    }
+}
+
 __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
                                 __global sort_key_t *keys_tmp, __global uint *vals_tmp,
                                 __global const uint *hist, uint n, uint num_blocks,
@@ -54,8 +68,10 @@ __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
     uint d = (uint)get_global_id(0);
     if (d >= num_buckets)
         return;
-    uint begin = min(hist[(size_t)d * num_blocks], n);
-    uint end = d + 1u < num_buckets ? min(hist[(size_t)(d + 1u) * num_blocks], n) : n;
+    uint begin = hist[(size_t)d * num_blocks];
+    uint end = d + 1u < num_buckets ? hist[(size_t)(d + 1u) * num_blocks] : n;
+    begin = begin < n ? begin : n;
+    end = end < n ? end : n;
     if (end <= begin + 1u)
         return;
     uint m = end - begin;
@@ -63,8 +79,8 @@ __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
     uint mask[LOCAL_PASSES];
     for (uint p = 0u; p < LOCAL_PASSES; ++p) {
         uint shift = p * LOCAL_BITS;
-        uint width = shift < low_bits ? min((uint)LOCAL_BITS, low_bits - shift) : 0u;
-        mask[p] = (1u << width) - 1u;
+        uint width = shift < low_bits ? low_bits - shift : 0u;
+        mask[p] = (1u << (width < LOCAL_BITS ? width : LOCAL_BITS)) - 1u;
     }
     uint cnt[LOCAL_PASSES][LRADIX];
     for (uint p = 0u; p < LOCAL_PASSES; ++p)
@@ -72,6 +88,7 @@ __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
             cnt[p][r] = 0u;
     for (uint i = begin; i < end; ++i) {
         sort_key_t k = keys[i];
+#pragma unroll
         for (uint p = 0u; p < LOCAL_PASSES; ++p)
             cnt[p][(uint)(k >> (p * LOCAL_BITS)) & mask[p]]++;
     }
@@ -90,17 +107,12 @@ __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
         }
         if (trivial)
             continue;
-        __global const sort_key_t *sk = in_tmp ? keys_tmp : keys;
-        __global const uint *sv = in_tmp ? vals_tmp : vals;
-        __global sort_key_t *dk = in_tmp ? keys : keys_tmp;
-        __global uint *dv = in_tmp ? vals : vals_tmp;
-        uint shift = p * LOCAL_BITS;
-        for (uint i = begin; i < end; ++i) {
-            sort_key_t k = sk[i];
-            uint q = cnt[p][(uint)(k >> shift) & mask[p]]++;
-            dk[q] = k;
-            dv[q] = sv[i];
-        }
+        if (in_tmp)
+            bucket_pass(keys_tmp, vals_tmp, keys, vals, begin, end, p * LOCAL_BITS, mask[p],
+                        cnt[p]);
+        else
+            bucket_pass(keys, vals, keys_tmp, vals_tmp, begin, end, p * LOCAL_BITS, mask[p],
+                        cnt[p]);
         in_tmp = !in_tmp;
     }
     if (in_tmp) {

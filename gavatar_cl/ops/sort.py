@@ -54,6 +54,7 @@ _SPLIT_LOCAL_BITS = 8
 # counters each. Below _MIN_SPLIT_N pairs plain LSD is as quick (launches dominate).
 _MIN_BUCKET = 256
 _MIN_SPLIT_N = 1 << 15
+_BUCKET_STAGE = "sort_bucket"
 _BUCKET_GROUP = 64  # work-items per group in the bucket sort (PoCL: one loop per group)
 
 
@@ -251,7 +252,7 @@ def _split_sort(tr: Transfer, keys_buf, vals_buf, n: int, key_bits: int, key64: 
     k_bucket = _kernel(rt, "radix_bucket_sort",
                        {"KEY64": int(bool(key64)), "LOCAL_BITS": _SPLIT_LOCAL_BITS,
                         "LOCAL_PASSES": -(-low_bits // _SPLIT_LOCAL_BITS)},
-                       5, 4, stage="sort_bucket")
+                       5, 4, stage=_BUCKET_STAGE)
     hist = rt.alloc(4 * hist_len)
     scratch = (rt.alloc(n * ksize), rt.alloc(n * 4))
     # The split pass writes the buckets where the result is wanted; the bucket sort uses
