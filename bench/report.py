@@ -65,19 +65,12 @@ def sort_section(d: dict) -> list[str]:
            f"keys, median of {d['repeat']}"
            + (f"; load average {load[0]:.2f}" if load else "") + "):", ""]
     out += tables.SORT.markdown(d)
-    for n, lay in d.get("layouts", {str(d["n"]): d["layout"]} if "layout" in d else {}).items():
-        out += ["", f"Our sort's layout at {n} pairs: {describe_sort_layout(lay)}."]
+    layouts = d.get("layouts") or ({str(d["n"]): d["layout"]} if "layout" in d else {})
+    for i, (n, lay) in enumerate(layouts.items()):
+        same = i > 0 and lay["scheme"] == next(iter(layouts.values()))["scheme"]
+        out += ["", f"Our sort's layout at {n} pairs: "
+                f"{tables.sort_layout_text(lay, scheme=not same)}."]
     return out
-
-
-def describe_sort_layout(lay: dict) -> str:
-    if "buckets" in lay:
-        return (f"{lay['scheme']}; here 1 pass of {lay['radix_bits']} bits into "
-                f"{lay['buckets']} buckets ({lay['blocks']} blocks), then "
-                f"{lay['bucket_passes']} passes of {lay['bucket_radix_bits']} bits in each "
-                f"bucket ({lay['device_kind']} plan)")
-    return (f"{lay['scheme']}; here {lay['passes']} passes of {lay['radix_bits']} bits, "
-            f"{lay['blocks']} blocks ({lay['device_kind']} plan)")
 
 
 def skin_section(d: dict) -> list[str]:

@@ -25,7 +25,7 @@ import sys
 import numpy as np
 import torch
 from common import BenchParser, environment, median, print_environment, time_calls, write_json
-from tables import SORT
+from tables import SORT, sort_layout_text
 
 from gavatar_cl.cl.bridge import Transfer
 from gavatar_cl.cl.device import get_runtime
@@ -109,18 +109,6 @@ def size_label(n: int) -> str:
     return f"{n >> 20}M" if n >= 1 << 20 and n % (1 << 20) == 0 else str(n)
 
 
-def describe(lay: dict) -> str:
-    """One line for the layout that ran (printed and in the README)."""
-    if "buckets" in lay:
-        plan = (f"1 pass of {lay['radix_bits']} bits into {lay['buckets']} buckets, "
-                f"{lay['blocks']} blocks of {lay['block_size']}, then {lay['bucket_passes']} "
-                f"in-cache passes of {lay['bucket_radix_bits']} bits per bucket")
-    else:
-        plan = (f"{lay['passes']} passes of {lay['radix_bits']} bits, {lay['blocks']} blocks "
-                f"of {lay['block_size']}, scan {lay['scan']}")
-    return f"{lay['scheme']}; {lay['device_kind']} plan: {plan}; {lay['launches']} launches"
-
-
 def bench_size(rt, n: int, bits: int, repeat: int, with_pyopencl: bool) -> tuple[dict, dict]:
     """Results rows (named with the size) and the layout that ran, for ``n`` pairs."""
     keys, values = make_pairs(n, bits)
@@ -130,7 +118,7 @@ def bench_size(rt, n: int, bits: int, repeat: int, with_pyopencl: bool) -> tuple
     lay = layout(n, bits, rt)
     lsd = layout(n, bits, rt, split=False)
     print(f"n={n}, key bits={bits}, median of {repeat}")
-    print(f"our layout: {describe(lay)}")
+    print(f"our layout: {sort_layout_text(lay)}")
     tag = size_label(n)
     t_fresh, t_out = f"{tag} torch.sort+gather", f"{tag} torch.sort+gather (out=)"
     fns = {
@@ -151,7 +139,7 @@ def bench_size(rt, n: int, bits: int, repeat: int, with_pyopencl: bool) -> tuple
         "every time, as the rasterizer's pooled buffers are: no fresh pages to fault in; "
         "ratio vs torch with out=",
         f"{tag} ours ({bits} bits, LSD plan)": f"the plain LSD plan forced (split=False, fresh "
-        f"outputs): {describe(lsd)}",
+        f"outputs): {sort_layout_text(lsd)}",
     }
     times, outs = time_calls(fns, repeat, warmup=2)
     if with_pyopencl:

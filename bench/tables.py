@@ -132,6 +132,22 @@ FPS_AVATAR = Table(
 
 # --- bench/sort.py, bench/skin.py -------------------------------------------------------
 
+def sort_layout_text(lay: dict, scheme: bool = True) -> str:
+    """ops.sort.layout's description of the sort that ran, in one line (``scheme``: with
+    the scheme's description ahead of the plan)."""
+    if "buckets" in lay:
+        plan = (f"1 pass of {lay['radix_bits']} bits into {lay['buckets']} buckets "
+                f"({lay['blocks']} blocks of {lay['block_size']}), then "
+                f"{lay['bucket_passes']} in-cache passes of {lay['bucket_radix_bits']} bits "
+                "in each bucket")
+    else:
+        plan = (f"{lay['passes']} passes of {lay['radix_bits']} bits, {lay['blocks']} blocks "
+                f"of {lay['block_size']}, scan {lay['scan']}")
+    launches = f"; {lay['launches']} launches" if "launches" in lay else ""
+    head = f"{lay['scheme']}; " if scheme else ""
+    return f"{head}{lay['device_kind']} plan: {plan}{launches}"
+
+
 SORT = Table(
     [Col("sort", "name", left=True), Col("pairs", "n"), Col("Mkeys/s", "mkeys_per_s", "{:.1f}"),
      Col("best Mkeys/s", "best_mkeys_per_s", "{:.1f}", "best", only="text"),
