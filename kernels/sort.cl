@@ -24,6 +24,9 @@
  * keep RADIX private counters hot in L1. Every store is bounds-checked against n, so a
  * histogram that does not match the data (a caller's error) cannot write out of bounds.
  *
+ * The split plan of ops/sort.py runs one pass of these on the top digit only (bucketing the
+ * pairs), then kernels/sort_bucket.cl sorts each bucket.
+ *
  * Defines: KEY64 (0/1), RADIX_BITS (digit width, 1..11 in use), SCAN_IN_SCATTER (0/1: the
  * scatter scans the raw histogram itself, so the scan launch is skipped; for few blocks).
  * OpenCL C 1.2; no atomics, no subgroups, no fixed work-group size.

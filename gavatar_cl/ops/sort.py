@@ -1,11 +1,20 @@
-"""Stable LSD radix sort of (key, value) pairs on OpenCL buffers (kernels/sort.cl).
+"""Stable radix sort of (key, value) pairs on OpenCL buffers (kernels/sort.cl,
+kernels/sort_bucket.cl).
 
 Tile binning sorts (tile << 32 | depth) keys with Gaussian ids as values; ``sort_pairs`` is
 the buffer-level entry point it uses (no host sync). ``radix_sort`` wraps it for torch
-tensors. Each pass is a per-block digit histogram, an exclusive scan of the digit-major
-histogram matrix and a stable scatter; with few blocks (CPU devices) the scatter does the
-scan itself, so a pass is two launches. Only the low ``key_bits`` bits are sorted, so a
-42-bit key costs 4 passes of 11 bits rather than 6 of 11 for all 64.
+tensors. Only the low ``key_bits`` bits are sorted. Two plans, both reduce-then-scan (no
+forward-progress guarantee between work-groups is needed):
+
+- LSD (GPUs; CPUs for one-digit keys, small sorts, or ``split=False``): each pass is a
+  per-block digit histogram, an exclusive scan of the digit-major histogram matrix and a
+  stable scatter; with few blocks (CPU devices) the scatter does the scan itself, so a pass
+  is two launches. A 42-bit key costs 4 passes of 11 bits on a CPU, 6 of 8 on a GPU.
+- split (CPUs): one such pass on the TOP digit groups the pairs into buckets, then every
+  bucket is sorted by the low bits with LSD passes that run in cache (sort_bucket.cl):
+  the whole-array scatter, whose every output line is a DRAM miss, is paid once.
+
+``layout`` says which plan a sort takes and its shape (bench/sort.py prints it).
 """
 
 from __future__ import annotations
@@ -54,7 +63,6 @@ _SPLIT_LOCAL_BITS = 8
 # counters each. Below _MIN_SPLIT_N pairs plain LSD is as quick (launches dominate).
 _MIN_BUCKET = 256
 _MIN_SPLIT_N = 1 << 15
-_BUCKET_STAGE = "sort_bucket"
 _BUCKET_GROUP = 64  # work-items per group in the bucket sort (PoCL: one loop per group)
 
 
@@ -252,7 +260,7 @@ def _split_sort(tr: Transfer, keys_buf, vals_buf, n: int, key_bits: int, key64: 
     k_bucket = _kernel(rt, "radix_bucket_sort",
                        {"KEY64": int(bool(key64)), "LOCAL_BITS": _SPLIT_LOCAL_BITS,
                         "LOCAL_PASSES": -(-low_bits // _SPLIT_LOCAL_BITS)},
-                       5, 4, stage=_BUCKET_STAGE)
+                       5, 4, stage="sort_bucket")
     hist = rt.alloc(4 * hist_len)
     scratch = (rt.alloc(n * ksize), rt.alloc(n * 4))
     # The split pass writes the buckets where the result is wanted; the bucket sort uses
