@@ -95,6 +95,7 @@ __kernel void radix_bucket_sort(__global sort_key_t *keys, __global uint *vals,
 
     /* Ping-pong between the data and the scratch range; in_tmp: the bucket is in scratch. */
     int in_tmp = 0;
+#pragma unroll
     for (uint p = 0u; p < LOCAL_PASSES; ++p) {
         /* counts -> first slot of each digit; a digit holding all m pairs: nothing moves */
         uint run = begin;
