@@ -39,8 +39,12 @@ def make_pairs(n: int, bits: int, seed: int = 0) -> tuple[torch.Tensor, torch.Te
     raw += rng.integers(0, 2, size=n, dtype=np.uint64)
     if bits < 64:
         raw &= np.uint64((1 << bits) - 1)
-    keys = torch.from_numpy(raw.view(np.int64).copy())
-    values = torch.from_numpy(rng.integers(-(1 << 31), 1 << 31, size=n, dtype=np.int32))
+    # torch's own allocations (64-byte aligned, as a torch user's tensors are): numpy's are
+    # 16-byte aligned, which cl/bridge.py copies instead of wrapping in place.
+    keys = torch.empty(n, dtype=torch.int64)
+    keys.numpy()[:] = raw.view(np.int64)
+    values = torch.empty(n, dtype=torch.int32)
+    values.numpy()[:] = rng.integers(-(1 << 31), 1 << 31, size=n, dtype=np.int32)
     return keys, values
 
 
