@@ -59,12 +59,17 @@ def fps_section(d: dict) -> list[str]:
 
 
 def sort_section(d: dict) -> list[str]:
-    out = [f"`python bench/sort.py` ({d['n']} pairs, {d['bits']}-bit keys, median of "
-           f"{d['repeat']}):", ""] + tables.SORT.markdown(d)
-    lay = d.get("layout")
-    if lay:
-        out += ["", f"Our sort's layout: {lay['scheme']}; here {lay['passes']} passes of "
-                f"{lay['radix_bits']} bits, {lay['blocks']} blocks ({lay['device_kind']} plan)."]
+    sizes = d.get("sizes", [d["n"]])
+    load = d.get("load_average")
+    out = [f"`python bench/sort.py` ({' and '.join(map(str, sizes))} pairs, {d['bits']}-bit "
+           f"keys, median of {d['repeat']}"
+           + (f"; load average {load[0]:.2f}" if load else "") + "):", ""]
+    out += tables.SORT.markdown(d)
+    layouts = d.get("layouts") or ({str(d["n"]): d["layout"]} if "layout" in d else {})
+    for i, (n, lay) in enumerate(layouts.items()):
+        same = i > 0 and lay["scheme"] == next(iter(layouts.values()))["scheme"]
+        out += ["", f"Our sort's layout at {n} pairs: "
+                f"{tables.sort_layout_text(lay, scheme=not same)}."]
     return out
 
 
