@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     benches = {
         "fps": (["bench/fps.py", "--parts", "scenes", "--backends", "opencl", "opencl-copy"],
                 150),
-        "sort": (["bench/sort.py"], 45), "skin": (["bench/skin.py"], 45),
+        "sort": (["bench/sort.py"], 75), "skin": (["bench/skin.py"], 45),
         "peak": (["bench/peak.py"], 75)}
     data["benchmarks"] = {}
     with tempfile.TemporaryDirectory() as tmp:
