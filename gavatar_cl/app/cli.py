@@ -37,7 +37,7 @@ from gavatar_cl.data.importers import (
 )
 from gavatar_cl.data.masks import MASK_MODES, parse_background
 from gavatar_cl.data.motions import MOTION_NAMES, NOVEL_MOTIONS, MotionError
-from gavatar_cl.data.synth import SynthConfig, SynthError, generate
+from gavatar_cl.data.synth import TRAIN_MOTIONS, SynthConfig, SynthError, generate
 from gavatar_cl.export.ply import PlyError
 from gavatar_cl.runs import RunError
 from gavatar_cl.train import distributed
@@ -82,7 +82,7 @@ def _phenotype(text: str) -> tuple[tuple[str, float], ...]:
 def _synth(args) -> int:
     try:
         hard = {k: getattr(args, k) for k in ("pose_error", "garment", "backdrop",
-                                               "mask_error", "fine_texture")
+                                               "mask_error", "fine_texture", "train_motion")
                 if getattr(args, k) is not None}  # flags given override the preset
         cfg = SynthConfig.preset(args.preset, size=args.size, n_train=args.train,
                                  n_test=args.test, n_novel_pose=args.novel_pose,
@@ -122,7 +122,8 @@ def _add_synth(sub) -> None:
     g.add_argument("--preset", choices=("none", "hard"), default="none",
                    help="hard: all of the options below on (pose error 4 degrees, a skirt, "
                    "the procedural backdrop, mask error 3 px at 512 px scaled with --size, "
-                   "fine texture); the options given override it")
+                   "fine texture, the exercise training motion); the options given override "
+                   "it")
     g.add_argument("--pose-error", type=float, default=None, metavar="DEG",
                    help="store estimated poses for train/test: RMS rotation error per joint "
                    "in degrees (smooth over time plus jitter), with translation and body-shape "
@@ -140,6 +141,10 @@ def _add_synth(sub) -> None:
     g.add_argument("--fine-texture", action=argparse.BooleanOptionalAction, default=None,
                    help="texture detail a few texels wide (pinstripes, small checks, "
                    "printed marks)")
+    g.add_argument("--train-motion", choices=TRAIN_MOTIONS, default=None,
+                   help="the train/test sequence: turn (an A-pose turn, knees and elbows "
+                   "barely bent) or exercise (the turn while striding, squatting, raising "
+                   "arms and legs: the pose-dependent clothing shows; default turn)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -27,6 +27,9 @@ from gavatar_cl.data.raycast import vertex_normals
 #: Skirt: rings (top to hem), columns around; margin (m) beyond the body and flare at the hem.
 SKIRT_RINGS, SKIRT_COLUMNS = 22, 80
 SKIRT_MARGIN, SKIRT_FLARE = 0.012, 0.075
+#: Share of the hem's skinning handed to the thighs, and the width (m) across the middle
+#: over which it passes from one thigh to the other.
+SKIRT_LAP, SKIRT_LAP_BLEND = 0.8, 0.12
 #: Folds where the skirt bunches: radial amplitude (m) per unit of compression, count around.
 FOLD_AMPLITUDE, FOLD_COUNT = 0.06, 12
 #: Ponytail: length (m), base and tip radius (m), segments, tube sides.
@@ -144,7 +147,16 @@ def make_skirt(body: BodyModel) -> Garment:
         down = np.concatenate([w[1:], w[-1:]])
         nb = (np.roll(w, 1, 1) + np.roll(w, -1, 1) + up + down) / 4
         w = (1 - a) * w + a * nb
-    w = w.reshape(len(rest), -1)
+    # Towards the hem the cloth rests on the thighs: hand weight over to them (each side to
+    # its own thigh, the middle to both), so that it drapes over the lap in a squat or a
+    # knee lift instead of hanging from the pelvis while the thighs come through it.
+    lap = np.zeros_like(w)
+    left = np.clip(0.5 + (rest[:, 0].reshape(SKIRT_RINGS, na) - cx) / SKIRT_LAP_BLEND, 0, 1)
+    lap[..., _joint(body, "upperleg01.L")] = left  # Anny's left is +X
+    lap[..., _joint(body, "upperleg01.R")] = 1.0 - left
+    u = np.clip((t - 0.2) / 0.6, 0.0, 1.0)
+    f = (SKIRT_LAP * u * u * (3 - 2 * u))[..., None]
+    w = ((1 - f) * w + f * lap).reshape(len(rest), -1)
     return Garment("skirt", rest, faces, uvs, uv_faces, w / w.sum(1, keepdims=True))
 
 

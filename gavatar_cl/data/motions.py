@@ -145,6 +145,85 @@ def turn_in_place(rig: Rig, n: int, n_turn: int, rng: np.random.Generator) -> np
     return pose
 
 
+#: The exercises of :func:`turn_and_exercise`, one repetition each, cycled in this order.
+EXERCISES = ("stride", "squat", "arm_raise", "leg_swing", "curl", "squat", "stride",
+             "knee_lift", "arm_raise")
+#: Frames of one repetition (the segments are this long, give or take a fifth).
+EXERCISE_FRAMES = 10
+
+
+def turn_and_exercise(rig: Rig, n: int, n_turn: int, rng: np.random.Generator) -> np.ndarray:
+    """The hard subject's training sequence: :func:`turn_in_place`'s turn, doing exercises
+    that bend the hips, knees, shoulders and elbows over the range of the novel poses
+    (strides, squats, arm raises, leg swings, elbow curls, knee lifts), one repetition per
+    segment of about :data:`EXERCISE_FRAMES` frames, alternating sides; the first round at
+    full depth (a little beyond the novel poses' bends), later ones at a random 60..100 %,
+    so that the novel poses are interpolations of bends seen in training, not copies.
+    The pose-dependent clothing (skirt, wrinkles) then has something to show: in the
+    A-pose turn the knees and elbows barely bend."""
+    pose = turn_in_place(rig, n, n_turn, rng)
+    start = 0
+    k = 0
+    done: list[str] = []
+    while start < n:
+        m = int(rng.integers(EXERCISE_FRAMES * 4 // 5, EXERCISE_FRAMES * 6 // 5 + 1))
+        seg = slice(start, min(start + m, n))
+        t = (np.arange(seg.stop - seg.start) + 0.5) / m
+        amp = rng.uniform(0.6, 1.0) if k >= len(EXERCISES) else 1.0  # each peak once
+        kind = EXERCISES[k % len(EXERCISES)]
+        side = ("L", "R")[done.count(kind) % 2]  # one-sided exercises alternate sides
+        other = "R" if side == "L" else "L"
+        part = rig.zeros(len(t))
+        _exercise(rig, kind, part, t, amp, side, other)
+        done.append(kind)
+        pose[seg] += part
+        start += m
+        k += 1
+    return pose
+
+
+def _exercise(rig: Rig, kind: str, pose: np.ndarray, t: np.ndarray, amp: float, side: str,
+              other: str) -> None:
+    """Add one repetition of exercise ``kind`` over times ``t`` in (0, 1) to ``pose``."""
+    d = amp * _bump(t)  # 0 -> amp -> 0: the repetition starts and ends at the A-pose
+    r = np.radians
+    if kind == "stride":  # one stride cycle in place, arms swinging against the legs
+        ph = 2 * math.pi * t
+        env = _bump(t) ** 0.25
+        for s, sign in ((side, 1.0), (other, -1.0)):
+            swing = sign * np.sin(ph)
+            rig.add_leg(pose, s, hip=amp * env * r(30) * swing,
+                        knee=amp * env * r(45) * np.clip(-sign * np.cos(ph), 0, None) ** 1.5)
+            rig.add_arm(pose, s, forward=-amp * env * r(30) * swing,
+                        elbow=amp * env * r(30))
+    elif kind == "squat":
+        for s in ("L", "R"):
+            rig.add_leg(pose, s, hip=r(95) * d, knee=r(125) * d, ankle=-r(25) * d,
+                        spread=r(12) * d)
+            rig.add_arm(pose, s, forward=r(60) * d, elbow=r(50) * d)
+        rig.add_spine(pose, lean=r(25) * d)
+    elif kind == "arm_raise":  # one arm high, the other to the side
+        rig.add_arm(pose, side, raise_=r(140) * d, elbow=r(20) * d)
+        rig.add_arm(pose, other, raise_=r(70) * d, forward=r(20) * d, elbow=r(60) * d)
+    elif kind == "leg_swing":  # a straight leg forward (the kick's extension)
+        rig.add_leg(pose, side, hip=r(90) * d, knee=r(15) * d)
+        rig.add_leg(pose, other, knee=r(10) * d)
+        rig.add_arm(pose, side, raise_=r(30) * d, forward=-r(20) * d)
+        rig.add_spine(pose, lean=-r(8) * d)
+    elif kind == "curl":  # elbow curls with a small knee bend
+        rig.add_arm(pose, side, forward=r(25) * d, elbow=r(120) * d)
+        rig.add_arm(pose, other, forward=r(10) * d, elbow=r(90) * d)
+        for s in ("L", "R"):
+            rig.add_leg(pose, s, hip=r(20) * d, knee=r(40) * d)
+    elif kind == "knee_lift":  # the kick's chamber: thigh up, knee bent
+        rig.add_leg(pose, side, hip=r(85) * d, knee=r(100) * d)
+        rig.add_leg(pose, other, knee=r(12) * d)
+        for s in ("L", "R"):
+            rig.add_arm(pose, s, raise_=r(25) * d, forward=r(20) * d, elbow=r(50) * d)
+    else:
+        raise ValueError(f"unknown exercise {kind!r}; known: {sorted(set(EXERCISES))}")
+
+
 def a_pose(rig: Rig, n: int = 1) -> np.ndarray:
     """The mean pose of :func:`turn_in_place`, facing the camera (the novel-view pose)."""
     pose = rig.zeros(n)

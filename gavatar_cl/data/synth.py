@@ -58,15 +58,17 @@ LIGHTING = Lighting()
 
 
 GARMENTS = ("none", "skirt")
+#: The train/test sequence: the A-pose turn, or the turn while exercising (the hard one).
+TRAIN_MOTIONS = ("turn", "exercise")
 #: ``--preset hard``: every difficulty of real footage on (the mask error is for 512 pixels
 #: and scales with the image size).
 HARD = {"pose_error": 4.0, "garment": "skirt", "backdrop": "procedural", "mask_error": 3.0,
-        "fine_texture": True}
+        "fine_texture": True, "train_motion": "exercise"}
 PRESETS = ("none", "hard")
 #: The options of the hard subject and their defaults (off): left out of ``metadata.json``
 #: when off, so the default subject stays byte for byte what it was before they existed.
 _HARD_DEFAULTS = {"pose_error": 0.0, "garment": "none", "backdrop": "none",
-                  "mask_error": 0.0, "fine_texture": False}
+                  "mask_error": 0.0, "fine_texture": False, "train_motion": "turn"}
 
 
 class SynthError(RuntimeError):
@@ -94,6 +96,8 @@ class SynthConfig:
     backdrop: str = "none"
     mask_error: float = 0.0  #: segmenter boundary error (pixels) of the stored masks
     fine_texture: bool = False  #: detail a few texels wide (stripes, checks, marks)
+    #: the train/test sequence: "turn" (A-pose) or "exercise" (bending while turning)
+    train_motion: str = "turn"
 
     def __post_init__(self):
         if not 16 <= self.size <= 4096:
@@ -114,6 +118,9 @@ class SynthConfig:
         if self.garment not in GARMENTS:
             raise ValueError(f"garment (--garment) must be one of {', '.join(GARMENTS)}, got "
                              f"{self.garment!r}")
+        if self.train_motion not in TRAIN_MOTIONS:
+            raise ValueError(f"train_motion (--train-motion) must be one of "
+                             f"{', '.join(TRAIN_MOTIONS)}, got {self.train_motion!r}")
         if self.backdrop not in ("none", "procedural"):
             if not str(self.backdrop).lower().endswith(".png"):
                 raise ValueError(f"backdrop (--backdrop) must be none, procedural or the path "
@@ -166,8 +173,9 @@ def camera(size: int, floor: float, yaw: float = 0.0) -> tuple[np.ndarray, np.nd
 def _splits(cfg: SynthConfig, rig: motions.Rig) -> dict[str, tuple[np.ndarray, float]]:
     """Per split: (poses [N, J, 3], camera orbit step in radians: 0 for the static camera)."""
     ss = np.random.SeedSequence(cfg.seed).spawn(2)[1]  # [0] is the texture's
-    seq = motions.turn_in_place(rig, cfg.n_train + cfg.n_test, cfg.n_train,
-                                np.random.default_rng(ss))
+    make = motions.turn_and_exercise if cfg.train_motion == "exercise" else \
+        motions.turn_in_place
+    seq = make(rig, cfg.n_train + cfg.n_test, cfg.n_train, np.random.default_rng(ss))
     out = {"train": (seq[:cfg.n_train], 0.0), "test": (seq[cfg.n_train:], 0.0),
            "novel_pose": (motions.novel_poses(rig, cfg.n_novel_pose, cfg.motions), 0.0),
            "novel_view": (motions.a_pose(rig, cfg.n_novel_view),
