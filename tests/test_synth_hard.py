@@ -23,6 +23,7 @@ from gavatar_cl.data import (
     load_subject,
     load_true_masks,
     load_true_poses,
+    motions,
     synth,
 )
 from gavatar_cl.data.garments import SKIRT_COLUMNS, SKIRT_RINGS, Dresser
@@ -32,6 +33,7 @@ from gavatar_cl.data.pose_errors import (
     rodrigues,
     rotation_error_deg,
 )
+from gavatar_cl.data.raycast import vertex_normals
 from gavatar_cl.data.texture import SHIRT, TROUSERS, classify, paint_texture
 from tests.test_data_synth import _files, _silhouette
 
@@ -196,6 +198,75 @@ def test_garment_moves_differently_from_the_body(body):
     assert 0 < amps[0][0] < amps[1][0] and amps[1][1] < amps[0][1] < 1
 
 
+def _bend_deg(pose, rig, joints):
+    """[N] largest rotation angle (degrees) over ``joints`` (names) per frame."""
+    return np.degrees(np.max([np.linalg.norm(pose[:, rig.j(j)], axis=-1) for j in joints], 0))
+
+
+def test_hard_training_motion_bends_the_joints_novel_poses_lie_within(body):
+    """The exercise sequence bends what the pose-dependent clothing follows (knees, hips,
+    elbows, shoulders) at least as far as the novel poses do, while the A-pose turn of the
+    default subject does not; and no novel pose is a copy of a training pose."""
+    cfg = synth.SynthConfig.preset("hard")
+    assert cfg.train_motion == "exercise" and synth.SynthConfig().train_motion == "turn"
+    rig = motions.Rig(body)
+    train = synth._splits(cfg, rig)["train"][0]
+    turn = synth._splits(synth.SynthConfig(), rig)["train"][0]
+    novel = motions.novel_poses(rig, cfg.n_novel_pose)
+    groups = {"knee": ("lowerleg01.L", "lowerleg01.R"), "hip": ("upperleg01.L", "upperleg01.R"),
+              "elbow": ("lowerarm01.L", "lowerarm01.R"),
+              "shoulder": ("upperarm01.L", "upperarm01.R")}
+    for name, joints in groups.items():
+        for j in joints:  # each side on its own: a pose encoder does not mirror
+            tr, nv = _bend_deg(train, rig, (j,)), _bend_deg(novel, rig, (j,))
+            assert tr.max() >= nv.max(), (j, tr.max(), nv.max())
+            assert _bend_deg(turn, rig, (j,)).max() < 0.5 * tr.max(), j
+        # bent over many frames, not in one
+        assert (_bend_deg(train, rig, joints) > 45).mean() > 0.1, name
+    assert _bend_deg(train, rig, groups["knee"]).max() > 100
+    assert _bend_deg(turn, rig, groups["knee"]).max() < 15  # why the turn could not serve
+    # Novel poses are not training poses (limb joints, ignoring the root's yaw).
+    limbs = [rig.j(j) for js in groups.values() for j in js]
+    gap = np.degrees(np.linalg.norm(novel[:, None, limbs] - train[None, :, limbs],
+                                    axis=-1).max(-1).min(1))
+    assert np.median(gap) > 10, np.median(gap)
+
+
+def _inside(v, bv, n):
+    """How many points ``v`` lie behind the tangent plane of their nearest body vertex."""
+    idx = np.concatenate([((v[i:i + 128, None] - bv[None]) ** 2).sum(-1).argmin(1)
+                          for i in range(0, len(v), 128)])
+    return int((((v - bv[idx]) * n[idx]).sum(1) < 0).sum())
+
+
+def test_skirt_stays_out_of_the_body_in_a_squat(body):
+    """Skinned and pushed out of the leg capsules, cloth still goes into the hips where the
+    thighs meet the belly in a deep squat (and its folds reach in); the posed skirt keeps
+    outside the body there."""
+    dresser = Dresser(body)
+    rig = motions.Rig(body)
+    faces = body.faces.numpy()
+    names = np.array(body.joint_names)[body.weights_idx[:, 0].numpy()]
+    below = np.array([n.startswith(("upperleg", "pelvis", "root", "spine0")) for n in names])
+    free = np.repeat(np.linspace(0, 1, SKIRT_RINGS), SKIRT_COLUMNS) > 0.1
+    for hip, knee in ((85, 110), (95, 125), (60, 60)):
+        pose = rig.zeros(1)
+        for s in ("L", "R"):
+            rig.add_leg(pose, s, hip=np.radians(hip), knee=np.radians(knee))
+        out = body.pose(torch.as_tensor(pose, dtype=torch.float32), backend="torch")
+        T = out.transforms[0].double().numpy()
+        bv = out.vertices[0].double().numpy()
+        sk = dresser.pose_skirt(T, out.joints[0].double().numpy(), np.zeros(3))
+        n = vertex_normals(bv, faces)[below]
+        bv = bv[below]
+        assert _inside(sk[free], bv, n) <= 3, (hip, knee, _inside(sk[free], bv, n))
+        if hip > 80:  # what the last step is for: without it, cloth inside the hips
+            loose = Dresser.__new__(Dresser)
+            loose.__dict__.update(dresser.__dict__, _out_of_body=lambda v, *_: v)
+            sk0 = loose.pose_skirt(T, out.joints[0].double().numpy(), np.zeros(3))
+            assert _inside(sk0[free], bv, n) > 20, (hip, knee)
+
+
 def test_masks_carry_the_configured_errors(subject):
     dil = ero = holes = 0
     disp = []
@@ -271,6 +342,14 @@ def test_default_subject_is_unchanged():
     assert set(synth.SynthConfig().to_json()) == keys
     assert set(synth.SynthConfig.preset("none", pose_error=0.0).to_json()) == keys
     assert not synth.SynthConfig().hard and synth.SynthConfig(fine_texture=True).hard
+    assert synth.SynthConfig(train_motion="exercise").hard
+    # The default subject's training sequence is still the A-pose turn, exactly.
+    body = load_anny(shape_space=False)
+    cfg, rig = synth.SynthConfig(), motions.Rig(body)
+    ss = np.random.SeedSequence(cfg.seed).spawn(2)[1]
+    seq = motions.turn_in_place(rig, cfg.n_train + cfg.n_test, cfg.n_train,
+                                np.random.default_rng(ss))
+    assert np.array_equal(synth._splits(cfg, rig)["train"][0], seq[:cfg.n_train])
 
 
 def test_interrupted_hard_run_resumes_to_the_same_bytes(tmp_path, subject, body,
@@ -308,6 +387,7 @@ def test_missing_truth_files_are_reported(tmp_path, subject):
     ({"pose_error": -1.0}, "pose_error"), ({"pose_error": float("nan")}, "pose_error"),
     ({"garment": "cape"}, "garment"), ({"backdrop": "room.jpg"}, r"\.png"),
     ({"backdrop": "/no/such/wall.png"}, "no such file"), ({"mask_error": 20.0}, "mask_error"),
+    ({"train_motion": "dance"}, "train_motion"),
 ])
 def test_bad_options_are_named(options, match):
     with pytest.raises(ValueError, match=match):

@@ -202,10 +202,19 @@ class Dresser:
         self._wrinkles = _make_wrinkles(body)
         sk = self.skirt.rest.reshape(SKIRT_RINGS, SKIRT_COLUMNS, 3)
         self._rest_edge = np.linalg.norm(sk[1:] - sk[:-1], axis=-1)
+        # The body under the skirt (hips, thighs, belly), which the cloth must stay out of.
+        names = np.array(body.joint_names)[body.weights_idx[:, 0].numpy()]
+        under = np.array([n.startswith(_SKIRT_JOINTS) for n in names])
+        rv = body.vertices.double().numpy()
+        self._under = Garment("under", rv[under], np.zeros((0, 3), np.int64),
+                              np.zeros((0, 2)), np.zeros((0, 3), np.int64),
+                              dense_weights(body)[under])
+        self._under_normals = vertex_normals(rv, body.faces.numpy())[under]
 
     def pose_skirt(self, transforms: np.ndarray, joints: np.ndarray,
                    trans: np.ndarray) -> np.ndarray:
-        """[V, 3] skirt vertices: skinned, pushed out of the legs, folded where bunched."""
+        """[V, 3] skirt vertices: skinned, pushed out of the legs, folded where bunched, then
+        kept out of the hips and thighs."""
         v = skin(self.skirt, transforms, trans)
         t = np.repeat(np.linspace(0.0, 1.0, SKIRT_RINGS), SKIRT_COLUMNS)
         free = t > 0.1  # the waistband stays where the skinning puts it
@@ -229,7 +238,24 @@ class Dresser:
             n *= np.where((n * out).sum(1, keepdims=True) < 0, -1.0, 1.0)  # outwards
             theta = np.tile(2 * np.pi * np.arange(SKIRT_COLUMNS) / SKIRT_COLUMNS, SKIRT_RINGS)
             v = v + n * (FOLD_AMPLITUDE * c * np.sin(FOLD_COUNT * theta + 5 * t))[:, None]
+        v[free] = self._out_of_body(v[free], transforms, trans)  # folds reach in too
         return v
+
+    def _out_of_body(self, v: np.ndarray, transforms: np.ndarray,
+                     trans: np.ndarray) -> np.ndarray:
+        """Skirt vertices ``v`` [N, 3] moved out of the skinned body under the skirt:
+        each to at least half the margin outside its nearest body vertex's tangent plane
+        (where the thighs meet the belly in a squat the capsules leave cloth inside)."""
+        u = self._under
+        T = np.einsum("vj,jab->vab", u.weights, transforms)
+        bv = np.einsum("vab,vb->va", T[:, :3, :3], u.rest) + T[:, :3, 3] + trans
+        n = np.einsum("vab,vb->va", T[:, :3, :3], self._under_normals)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+        idx = np.concatenate([((v[s:s + 256, None] - bv[None]) ** 2).sum(-1).argmin(1)
+                              for s in range(0, len(v), 256)])
+        depth = ((v - bv[idx]) * n[idx]).sum(1)
+        lift = np.maximum(0.5 * SKIRT_MARGIN - depth, 0.0)
+        return v + n[idx] * lift[:, None]
 
     def pose_hair(self, transforms: np.ndarray, trans: np.ndarray) -> np.ndarray:
         """[V, 3] ponytail vertices: the base rigid with the head, bending towards gravity."""
