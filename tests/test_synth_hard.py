@@ -405,6 +405,7 @@ def test_cli(tmp_path, capsys):
     opts = json.loads((out / "metadata.json").read_text())["generator"]["options"]
     assert opts["pose_error"] == 4.0 and opts["mask_error"] == 0.188  # 3 px at 512, scaled
     assert "garment" not in opts and "fine_texture" not in opts  # overridden off
+    assert opts["train_motion"] == "exercise"
     assert main(args) == 0  # resumes: nothing left to do
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"not a png")
