@@ -102,7 +102,8 @@ def _synth(args) -> int:
 def _add_synth(sub) -> None:
     p = sub.add_parser("synth", help="generate the synthetic default subject (Anny)",
                        description="Render a synthetic monocular video of a clothed-looking "
-                       "Anny with ground truth: train/test (turning in an A-pose), "
+                       "Anny with ground truth: train/test (turning in an A-pose, or exercising "
+                       "while turning with --train-motion exercise), "
                        "novel_pose and novel_view splits. Re-running resumes.")
     p.add_argument("--out", required=True, help="subject folder to write (or resume)")
     p.add_argument("--size", type=int, default=512, help="image width and height")
