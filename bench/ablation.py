@@ -120,15 +120,30 @@ def budget(args) -> dict:
     return s
 
 
+#: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
+#: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
+REFINE_KEYS = ("w_pose_prior", "refine_start", "refine_depth")
+
+
+def refine_options(args) -> dict:
+    """The motion-refinement options of the command line (the rows that refine use them)."""
+    return {"w_pose_prior": args.pose_prior, "refine_start": args.refine_start,
+            "refine_depth": not args.no_refine_depth, "motion_knots": args.motion_knots}
+
+
 def configs(row: str, sched: dict, args):
     """(TrainConfig, AvatarConfig, Stage2Config) of a trained row."""
     o = TRAINED[row]
+    ro = refine_options(args) if o.get("motion_refinement") is None and \
+        o.get("poses") != "true" else {}
     tc = TrainConfig(epochs=sched["epochs"], image_size=sched["image_size"],
                      backend=args.backend, lpips_weights=args.lpips_weights, ckpt_every=100,
                      w_offset=o.get("w_offset", TrainConfig.w_offset),
-                     pose_file=TRUE_POSE_FILE if o.get("poses") == "true" else None)
+                     pose_file=TRUE_POSE_FILE if o.get("poses") == "true" else None,
+                     **{k: ro[k] for k in REFINE_KEYS if k in ro})
     mc = AvatarConfig(**{k: sched[k] for k in MODEL_KEYS},
-                      motion_refinement=o.get("motion_refinement"))
+                      motion_refinement=o.get("motion_refinement"),
+                      motion_knots=ro.get("motion_knots", 0))
     c2 = Stage2Config(epochs=sched["stage2_epochs"], lpips_weights=args.lpips_weights,
                       ckpt_every=100,
                       w_pose_feature=o.get("w_pose_feature", Stage2Config.w_pose_feature))
@@ -141,9 +156,11 @@ def _same_options(run: Path, tc: TrainConfig, mc: AvatarConfig) -> bool:
     except Exception:  # noqa: BLE001  (no run, or a broken one: train it again)
         return False
     want = {"epochs": tc.epochs, "image_size": tc.image_size, "w_offset": tc.w_offset,
-            "pose_file": tc.pose_file}
-    have = {k: cfg["train"].get(k) for k in want}
-    model_ok = all(cfg["model"].get(k) == getattr(mc, k) for k in MODEL_KEYS)
+            "pose_file": tc.pose_file, **{k: getattr(tc, k) for k in REFINE_KEYS}}
+    # an option the run's version did not have stands at its default
+    have = {k: cfg["train"].get(k, getattr(TrainConfig, k)) for k in want}
+    model_ok = all(cfg["model"].get(k) == getattr(mc, k) for k in MODEL_KEYS) and \
+        cfg["model"].get("motion_knots", 0) == mc.motion_knots
     mr_ok = mc.motion_refinement is None or cfg["model"].get("motion_refinement") == \
         mc.motion_refinement
     return have == want and model_ok and mr_ok
@@ -196,11 +213,17 @@ def pose_error(run: Path) -> dict | None:
     wrong = (sp - tp).abs().amax(dim=(0, 2)) > 1e-6  # [J]
     if not wrong.any():  # trained on the truth: every joint
         wrong = torch.ones_like(wrong)
-    return {"joints": int(wrong.sum()),
-            "stored_deg": _angle_deg(sp[:, wrong], tp[:, wrong]),
-            "refined_deg": _angle_deg(rp[:, wrong], tp[:, wrong]),
-            "stored_trans_cm": float(100 * (st - tt).norm(dim=-1).mean()),
-            "refined_trans_cm": float(100 * (rt - tt).norm(dim=-1).mean())}
+    out = {"joints": int(wrong.sum()),
+           "stored_deg": _angle_deg(sp[:, wrong], tp[:, wrong]),
+           "refined_deg": _angle_deg(rp[:, wrong], tp[:, wrong]),
+           "stored_trans_cm": float(100 * (st - tt).norm(dim=-1).mean()),
+           "refined_trans_cm": float(100 * (rt - tt).norm(dim=-1).mean()),
+           # the mean error (world axes): a drift shared by every frame, e.g. in depth
+           "refined_trans_bias_cm": [round(float(v), 2) for v in 100 * (rt - tt).mean(0)]}
+    if not wrong.all():  # joints the estimate has right: how far refinement moved them
+        out["other_joints"] = int((~wrong).sum())
+        out["other_refined_deg"] = _angle_deg(rp[:, ~wrong], tp[:, ~wrong])
+    return out
 
 
 def score(run: Path, stage: int, args) -> dict:
@@ -319,6 +342,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="test-pose refinement iterations per frame (default 30; quick 3)")
     p.add_argument("--eval-frames", type=int, default=None,
                    help="score the first N frames of each split (default: all)")
+    g = p.add_argument_group("motion refinement of the rows that refine (full, "
+                             "no_stage2, no_regularisers; see gavatar train --help)")
+    g.add_argument("--pose-prior", type=float, default=TrainConfig.w_pose_prior,
+                   metavar="W", help="pull toward the estimated poses (default: none)")
+    g.add_argument("--refine-start", type=int, default=TrainConfig.refine_start,
+                   metavar="EPOCH", help="the stage-1 epoch refinement starts at")
+    g.add_argument("--no-refine-depth", action="store_true",
+                   help="hold the depth along the camera's axis")
+    g.add_argument("--motion-knots", type=int, default=AvatarConfig.motion_knots,
+                   metavar="N", help="a temporally smooth correction, a knot every N frames")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
     p.add_argument("--lpips-weights", default=None, help="local LPIPS weights: adds LPIPS")
     p.add_argument("--png", type=Path, default=None,
@@ -351,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     d = {"command": command("ablation.py", argv), "environment": env,
          "subject": {"path": str(subject), "poses": meta.get("poses"),
                      "generator": (meta.get("generator") or {}).get("preset")},
-         "budget": sched, "protocol": {
+         "budget": sched, "motion_refinement": refine_options(args), "protocol": {
              "refine_test_iters": args.refine_iters, "eval_frames": args.eval_frames,
              "test": "estimated test poses refined with the avatar frozen (true-pose row: "
                      "the true test poses)",
@@ -368,10 +401,15 @@ def main(argv: list[str] | None = None) -> int:
         d["notes"].append("Budget reduced from the demo's (" + ", ".join(
             f"{k} {a} -> {b}" for k, (a, b) in changed.items()) + ") to finish in the time "
             "the shared machine had: the rows compare with each other, not with the demo.")
+    ro = refine_options(args)
     d["notes"].append(f"Motion refinement moves a training frame's pose only when the frame "
-                      f"is in the batch: {sched['epochs']} SparseAdam steps per frame here "
-                      f"(one per stage-1 epoch, lr 5e-3 falling x0.1 twice), against the "
-                      f"paper's 200; the pose-error column shows how far they went.")
+                      f"is in the batch: {sched['epochs'] - ro['refine_start']} SparseAdam "
+                      f"steps per frame here (one per stage-1 epoch from epoch "
+                      f"{ro['refine_start']}, lr 5e-3 falling x0.1 twice), against the "
+                      f"paper's 200"
+                      + (f"; the knots (one every {ro['motion_knots']} frames) move with "
+                         f"every frame beside them" if ro["motion_knots"] else "")
+                      + "; the pose-error column shows how far they went.")
     if args.eval_frames:
         d["notes"].append(f"Scored on the first {args.eval_frames} frames of each split.")
     threads = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "POCL_MAX_PTHREAD_COUNT")

@@ -155,7 +155,10 @@ def read_checkpoint(path: Path, model: AvatarModel | None = None, stage: int | N
             raise RunError(f"{path}: made for body {ck['body']!r} with "
                            f"{ck['num_gaussians']} Gaussians; this data and configuration "
                            f"give {model.body.name!r} with {model.num_gaussians}")
-        if ck.get("model_config") != model_config_dict(model.config):
+        stored = ck.get("model_config")
+        if isinstance(stored, dict):  # an option added since takes its default
+            stored = {**model_config_dict(AvatarConfig()), **stored}
+        if stored != model_config_dict(model.config):
             raise RunError(f"{path}: made with model options {ck.get('model_config')}, "
                            f"not {model_config_dict(model.config)}")
     return ck

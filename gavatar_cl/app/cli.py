@@ -152,7 +152,7 @@ def _model_config(args) -> AvatarConfig:
                         mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
                         motion_refinement=mr, anisotropic=args.anisotropic,
                         learn_opacity=args.learn_opacity, encoder_width=args.encoder_width,
-                        scale_min_texels=args.scale_min)
+                        scale_min_texels=args.scale_min, motion_knots=args.motion_knots)
 
 
 def _print_summary(r: dict) -> None:
@@ -171,7 +171,8 @@ def _stage_configs(args):
                      image_size=args.image_size, ckpt_every=args.ckpt_every, seed=args.seed,
                      scale_warmup_iters=args.scale_warmup, lpips_weights=args.lpips_weights,
                      mask=args.mask, background=args.bg, pose_file=pose_file,
-                     w_offset=args.w_offset)
+                     w_offset=args.w_offset, w_pose_prior=args.pose_prior,
+                     refine_start=args.refine_start, refine_depth=args.refine_depth)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
                       lpips_weights=args.lpips_weights, w_pose_feature=args.w_pose_feature)
     return tc, c2
@@ -253,6 +254,10 @@ def _add_model_args(p) -> None:
                    "poses are ground truth)")
     g.add_argument("--no-motion-refinement", action="store_true",
                    help="same as --motion-refinement off")
+    g.add_argument("--motion-knots", type=int, default=d.motion_knots, metavar="N",
+                   help="motion refinement also fits a correction shared by neighbouring "
+                   "frames, piecewise linear with a knot every N training frames (an "
+                   "estimator's error drifts slowly; default 0: per-frame only, the paper's)")
 
 
 def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
@@ -277,6 +282,19 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
     g.add_argument("--w-pose-feature", type=float, default=d2.w_pose_feature,
                    help=f"weight of stage 2's pose-feature L2 (default {d2.w_pose_feature}; "
                    "0 turns it off)")
+    g.add_argument("--pose-prior", type=float, default=d1.w_pose_prior, metavar="W",
+                   help="motion refinement: weight of the squared distance of the refined "
+                   "poses (radians) and translations (metres) from the estimate's "
+                   f"(default {d1.w_pose_prior:g}: none, the paper's)")
+    g.add_argument("--refine-start", type=int, default=d1.refine_start, metavar="EPOCH",
+                   help="motion refinement starts at this stage-1 epoch, its learning-rate "
+                   "steps scaled to the epochs left (default 0: at once, the paper's)")
+    g.add_argument("--refine-depth", action=argparse.BooleanOptionalAction,
+                   default=d1.refine_depth,
+                   help="motion refinement moves the body along the camera's axis too "
+                   "(default: yes, the paper's); --no-refine-depth only across it: depth "
+                   "trades against body size, so with an estimated body shape it absorbs "
+                   "the shape's error")
     g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
     g.add_argument("--seed", type=int, default=0)
 

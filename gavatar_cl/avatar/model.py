@@ -52,6 +52,13 @@ class AvatarConfig:
     scale_max_texels: float = 2.0
     #: refine per-frame poses in stage 1; None: decided by the data (off for ground truth)
     motion_refinement: bool | None = None
+    #: motion refinement also fits a correction shared by neighbouring training frames,
+    #: piecewise linear in the frame index with a knot every ``motion_knots`` frames (0:
+    #: per-frame corrections only). A monocular estimate's error drifts slowly over the
+    #: video, and a frame's own embedding moves once an epoch, a knot by every frame
+    #: beside it: the drift is fitted in a few dozen epochs (the training split must be
+    #: in video order, as every layout stores it).
+    motion_knots: int = 0
     anisotropic: bool = False  #: three scales and a rotation per Gaussian (paper: one scale)
     learn_opacity: bool = False  #: an opacity head (paper: opacity 1)
     encoder_width: int = 16  #: stage 2's UNet channels at full resolution
@@ -215,8 +222,16 @@ class AvatarModel(nn.Module):
         with torch.no_grad():
             self.pose_embed.weight.copy_(train_pose.float().reshape(n, j * 3))
             self.trans_embed.weight.copy_(train_trans.float())
-        self.pose_embed.weight.requires_grad_(bool(config.motion_refinement))
-        self.trans_embed.weight.requires_grad_(bool(config.motion_refinement))
+        if config.motion_knots < 0:
+            raise ValueError(f"motion_knots: must be >= 0, got {config.motion_knots}")
+        if config.motion_knots:  # zero corrections: the stored poses until refined
+            k = -(-(n - 1) // config.motion_knots) + 1
+            self.pose_knots = nn.Embedding(k, j * 3, sparse=True)
+            self.trans_knots = nn.Embedding(k, 3, sparse=True)
+            nn.init.zeros_(self.pose_knots.weight)
+            nn.init.zeros_(self.trans_knots.weight)
+        for p in self.motion_parameters():
+            p.requires_grad_(bool(config.motion_refinement))
 
     @property
     def num_gaussians(self) -> int:
@@ -232,10 +247,27 @@ class AvatarModel(nn.Module):
             return None
         return self.train_expression[torch.as_tensor(frames, dtype=torch.long)]
 
+    def motion_parameters(self) -> list[nn.Parameter]:
+        """What motion refinement optimises: the per-frame pose and translation embeddings
+        (and the knots of ``motion_knots``), all sparse."""
+        out = [self.pose_embed.weight, self.trans_embed.weight]
+        if self.config.motion_knots:
+            out += [self.pose_knots.weight, self.trans_knots.weight]
+        return out
+
     def frame_pose(self, frames) -> tuple[torch.Tensor, torch.Tensor]:
-        """(pose [B, J, 3], trans [B, 3]) of training frames: the (refined) embeddings."""
+        """(pose [B, J, 3], trans [B, 3]) of training frames: the (refined) embeddings,
+        plus the knots' interpolated correction with ``motion_knots``."""
         frames = torch.as_tensor(frames, dtype=torch.long)
-        return self.pose_embed(frames).view(len(frames), -1, 3), self.trans_embed(frames)
+        pose, trans = self.pose_embed(frames), self.trans_embed(frames)
+        step = self.config.motion_knots
+        if step:
+            k0 = torch.div(frames, step, rounding_mode="floor")
+            w1 = ((frames - k0 * step).float() / step)[:, None]
+            k1 = (k0 + 1).clamp(max=self.pose_knots.num_embeddings - 1)
+            pose = pose + (1 - w1) * self.pose_knots(k0) + w1 * self.pose_knots(k1)
+            trans = trans + (1 - w1) * self.trans_knots(k0) + w1 * self.trans_knots(k1)
+        return pose.view(len(frames), -1, 3), trans
 
     def pose_maps(self, pose: torch.Tensor) -> torch.Tensor:
         """Posed UV position maps [B, 3, R, R] of poses [B, J, 3]: the posed body surface at

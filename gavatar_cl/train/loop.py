@@ -41,6 +41,9 @@ class Optim:
     name: str
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LRScheduler | None = None
+    #: neither the optimizer nor its scheduler steps before this epoch (the scheduler
+    #: counts the epochs from it)
+    start_epoch: int = 0
 
 
 def milestones(epochs: int) -> list[int]:
@@ -155,6 +158,8 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
             t2 = time.perf_counter()
             ramp = min(1.0, (it + 1) / lr_warmup) if lr_warmup else 1.0
             for o in optims:
+                if epoch < o.start_epoch:
+                    continue
                 saved = [g["lr"] for g in o.optimizer.param_groups]
                 for g in o.optimizer.param_groups:
                     g["lr"] *= ramp
@@ -165,7 +170,7 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
             it += 1
             if it % iters_per_epoch == 0:
                 for o in optims:  # per epoch, not per iteration (the original's defect)
-                    if o.scheduler is not None:
+                    if o.scheduler is not None and epoch >= o.start_epoch:
                         o.scheduler.step()
             p = metrics["psnr"]
             ar = timings.pop("allreduce", None)

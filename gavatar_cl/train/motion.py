@@ -27,14 +27,29 @@ DEFAULT_REFINE_ITERS = 50
 POSE_LR = 5e-3
 
 
-def motion_optim(pose_weight: torch.Tensor, trans_weight: torch.Tensor, lr: float,
-                 epochs: int) -> Optim:
+def motion_optim(params: list[torch.Tensor], lr: float, epochs: int,
+                 start: int = 0) -> Optim:
     """The optimiser of per-frame pose and translation embeddings (sparse: SparseAdam moves
     only the frames of the batch; dense Adam would keep moving the others on stale
-    momentum), its rate x0.1 at the paper's milestones scaled to ``epochs`` steps."""
-    opt = torch.optim.SparseAdam([pose_weight, trans_weight], lr=lr)
+    momentum), its rate x0.1 at the paper's milestones scaled to the ``epochs - start``
+    epochs (steps) from ``start`` on; before epoch ``start`` it does not step."""
+    if not 0 <= start < epochs:
+        raise ValueError(f"refine_start: must be in [0, {epochs}) (the epochs), got {start}")
+    opt = torch.optim.SparseAdam(list(params), lr=lr)
     return Optim("pose", opt, torch.optim.lr_scheduler.MultiStepLR(
-        opt, milestones=milestones(epochs), gamma=0.1))
+        opt, milestones=milestones(epochs - start), gamma=0.1),
+        start_epoch=start)
+
+
+def prior_term(pose: torch.Tensor, trans: torch.Tensor, est_pose: torch.Tensor,
+               est_trans: torch.Tensor) -> torch.Tensor:
+    """The pull of refined poses toward the estimate: the squared distance of pose [B, J, 3]
+    (axis-angle, radians, summed over the joints) and translation [B, 3] (metres) from the
+    estimate's, averaged over the batch. Under Adam a joint whose image gradient is noise
+    (too small to see at the render's size) would otherwise random-walk by about the
+    learning rate every step; with this term it stays by the estimate."""
+    return ((pose - est_pose) ** 2).sum((1, 2)).mean() + \
+        ((trans - est_trans) ** 2).sum(1).mean()
 
 
 @dataclasses.dataclass
@@ -117,7 +132,7 @@ def refine_poses(model: AvatarModel, images: torch.Tensor, K: torch.Tensor,
 
             with torch.no_grad():
                 before[sl] = frame_loss(loss_cfg, render(), gt)
-            opt = motion_optim(pe.weight, te.weight, lr, iterations)
+            opt = motion_optim([pe.weight, te.weight], lr, iterations)
             for _ in range(iterations):
                 loss = weighted(image_terms(loss_cfg, render(), gt, None, False, backend))
                 opt.optimizer.zero_grad(set_to_none=True)

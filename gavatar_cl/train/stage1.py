@@ -33,7 +33,7 @@ from gavatar_cl.runs import (
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
 from gavatar_cl.train.losses import image_terms
-from gavatar_cl.train.motion import motion_optim
+from gavatar_cl.train.motion import motion_optim, prior_term
 
 
 @dataclasses.dataclass
@@ -47,6 +47,18 @@ class TrainConfig:
     lr_network: float = 3e-3
     lr_features: float = 5e-4
     lr_pose: float = 5e-3
+    #: motion refinement: the weight of the pull toward the estimated poses
+    #: (:func:`~gavatar_cl.train.motion.prior_term`; 0: none, the paper's)
+    w_pose_prior: float = 0.0
+    #: motion refinement starts at this epoch (0: at once, the paper's), once the avatar
+    #: is sharp enough for its gradients to say where a limb is
+    refine_start: int = 0
+    #: motion refinement moves the root along the camera's optical axis too (the paper's);
+    #: False: only across it. Depth trades against body size (a body 1.5 % too tall fits
+    #: the frames 1.5 % further away), so with an estimated body shape the refined depth
+    #: absorbs the shape's error, and the avatar is then the wrong size wherever it is
+    #: placed at its true depth (novel poses)
+    refine_depth: bool = True
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -155,8 +167,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
     size = train_cfg.image_size or tr.image_size[0]
     torch.manual_seed(train_cfg.seed)  # the initial weights depend on the seed only
     model = build_model(subject, model_cfg, spec)
-    images, K, ext, _, _ = split_tensors(tr, size, model.body.num_joints, train_cfg.mask,
-                                         train_cfg.background)
+    images, K, ext, est_pose, est_trans = split_tensors(
+        tr, size, model.body.num_joints, train_cfg.mask, train_cfg.background)
     bg = tuple(c / 255 for c in train_cfg.background)
     n = len(tr)
     # Only now, with the data and the body model checked: a refused run writes nothing.
@@ -185,8 +197,15 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
     optims = [Optim("main", opt, torch.optim.lr_scheduler.MultiStepLR(
         opt, milestones=milestones(e), gamma=0.1))]
     if model_cfg.motion_refinement:
-        optims.append(motion_optim(model.pose_embed.weight, model.trans_embed.weight,
-                                   train_cfg.lr_pose, e))
+        if model_cfg.motion_knots and dist.active:
+            raise TrainingError("motion_knots: not supported in a distributed job (the "
+                                "gradient all-reduce sums per-frame rows only)")
+        try:
+            optims.append(motion_optim(model.motion_parameters(), train_cfg.lr_pose, e,
+                                       train_cfg.refine_start))
+        except ValueError as exc:
+            raise TrainingError(str(exc)) from None
+    prior = train_cfg.w_pose_prior if model_cfg.motion_refinement else 0.0
     iters_per_epoch = -(-n // (train_cfg.batch_size * dist.world))
     total = e * iters_per_epoch
     warm = train_cfg.scale_warmup_iters
@@ -199,6 +218,10 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             f"{train_cfg.backend}, {e} epochs x {iters_per_epoch} iterations, batch "
             f"{train_cfg.batch_size}, scale warm-up {warm} iterations, motion refinement "
             f"{'on' if model_cfg.motion_refinement else 'off'}"
+            + (f" (from epoch {train_cfg.refine_start}, prior weight "
+               f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
+               + ("" if train_cfg.refine_depth else ", depth held") + ")"
+               if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
             + f"; body {spec.type}" + (f" from {spec.path} ({spec.gender})" if spec.path
@@ -214,8 +237,15 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
 
     def step(idx, it, epoch):
         e_idx = ext if ext.ndim == 2 else ext[idx]
-        ren = model.render(idx, K, e_idx, size, size, backend=train_cfg.backend,
-                           warmup=it < warm, bg=bg)
+        pose, trans = model.frame_pose(idx)
+        if not train_cfg.refine_depth:  # no gradient along the axis: its depth stays
+            axis = (e_idx[..., 2, :3] if e_idx.ndim == 3 else
+                    e_idx[None, 2, :3].expand(len(idx), 3)).to(trans.dtype)
+            delta = trans - est_trans[idx]
+            trans = trans - (delta * axis).sum(-1, keepdim=True) * axis
+        ren = model.render(None, K, e_idx, size, size, pose=pose, trans=trans,
+                           expression=model.frame_expression(idx),
+                           backend=train_cfg.backend, warmup=it < warm, bg=bg)
         gt = images[idx]
         pred = ren.images
         d = ren.decoded
@@ -224,6 +254,9 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (train_cfg.w_scale, d.scales.mean())
         terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
+        if prior:
+            terms["pose_prior"] = (prior, prior_term(pose, trans, est_pose[idx],
+                                                     est_trans[idx]))
         return pred, gt, terms, ren.timings
 
     summary = fit(stage=1, model=model, n_frames=n, epochs=e,

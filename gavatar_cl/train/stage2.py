@@ -156,8 +156,8 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
 
     # Frozen: the feature tensor and the (refined) poses; trained: encoder and decoder.
     model.features.requires_grad_(False)
-    model.pose_embed.weight.requires_grad_(False)
-    model.trans_embed.weight.requires_grad_(False)
+    for p in model.motion_parameters():
+        p.requires_grad_(False)
     model.use_pose_encoder = True
     torch.manual_seed(cfg2.seed + 1)
     opt = torch.optim.Adam([

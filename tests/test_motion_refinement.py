@@ -1,0 +1,139 @@
+"""Stage 1's motion refinement and its controls: the knots' shared, temporally smooth
+correction, the delayed start and the prior toward the estimated poses."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from gavatar_cl.avatar import AvatarConfig
+from gavatar_cl.data import load_subject
+from gavatar_cl.data.dataset import POSE_FILE, TRUE_POSE_FILE
+from gavatar_cl.data.synth import SynthConfig, generate
+from gavatar_cl.runs import build_model, load_run, read_checkpoint, write_checkpoint
+from gavatar_cl.train import train_stage1
+from gavatar_cl.train.loop import TrainingError
+from gavatar_cl.train.motion import motion_optim
+from gavatar_cl.train.stage1 import TrainConfig
+
+MODEL = dict(query_res=64, feat_channels=16, feat_res=32, mlp_width=32, mlp_depth=3,
+             mlp_skip=2, encoder_width=8, encoder_depth=2, motion_refinement=True)
+N_TRAIN = 6
+
+
+@pytest.fixture(scope="module")
+def subject(tmp_path_factory):
+    """A tiny synthetic subject whose training poses are estimates (the truth beside)."""
+    out = tmp_path_factory.mktemp("mr_subject")
+    generate(out, SynthConfig(size=48, n_train=N_TRAIN, n_test=0, n_novel_pose=0,
+                              n_novel_view=0, supersample=1), progress=False)
+    tr = out / "train"
+    shutil.copy(tr / POSE_FILE, tr / TRUE_POSE_FILE)
+    d = dict(np.load(tr / POSE_FILE))
+    g = np.random.default_rng(0)
+    d["body_pose"] = (d["body_pose"] + np.deg2rad(4.0) * g.standard_normal(
+        d["body_pose"].shape)).astype(np.float32)
+    np.savez(tr / POSE_FILE, **d)
+    meta = json.loads((out / "metadata.json").read_text())
+    meta["poses"] = "estimated"
+    meta["true_pose_file"] = TRUE_POSE_FILE
+    (out / "metadata.json").write_text(json.dumps(meta))
+    return out
+
+
+def _train(subject, out, stop_after=None, model=None, **kw):
+    cfg = TrainConfig(**{"epochs": 6, "scale_warmup_iters": 0, "ckpt_every": 0, **kw})
+    train_stage1(subject, out, cfg, AvatarConfig(**{**MODEL, **(model or {})}),
+                 progress=False, stop_after=stop_after)
+    m, _, subj = load_run(out, stage=1)
+    with torch.no_grad():
+        pose, trans = m.frame_pose(torch.arange(N_TRAIN))
+    tr = subj["train"]
+    stored = torch.as_tensor(tr.body_pose, dtype=torch.float32).view(N_TRAIN, -1, 3)
+    return pose - stored, trans - torch.as_tensor(tr.trans, dtype=torch.float32)
+
+
+def test_knots_interpolate_a_shared_correction(subject):
+    """With knots every 4 frames the correction of frame 4 is knot 1's, frame 2's the
+    mean of knots 0 and 1, frame 5's 3/4 of knot 1 and 1/4 of knot 2; at start it is zero."""
+    subj = load_subject(subject, splits=["train"])
+    m = build_model(subj, AvatarConfig(**MODEL, motion_knots=4))
+    assert m.pose_knots.num_embeddings == 3  # frames 0..5: knots at 0, 4 (and 8)
+    base_p, base_t = (x.detach().clone() for x in m.frame_pose(torch.arange(N_TRAIN)))
+    assert torch.equal(base_p, m.pose_embed.weight.detach().view(N_TRAIN, -1, 3))
+    with torch.no_grad():
+        for k in range(3):
+            m.pose_knots.weight[k] = k + 1.0
+            m.trans_knots.weight[k] = 10.0 * (k + 1)
+    pose, trans = (x.detach() for x in m.frame_pose(torch.arange(N_TRAIN)))
+    dp = (pose - base_p)[:, 0, 0]
+    torch.testing.assert_close(dp, torch.tensor([1.0, 1.25, 1.5, 1.75, 2.0, 2.25]))
+    torch.testing.assert_close((trans - base_t)[:, 1], 10.0 * torch.tensor(
+        [1.0, 1.25, 1.5, 1.75, 2.0, 2.25]))
+    assert len(m.motion_parameters()) == 4
+    assert all(p.requires_grad for p in m.motion_parameters())
+
+
+def test_knots_move_in_training_and_are_frozen_off(subject, tmp_path):
+    _train(subject, tmp_path / "on", model={"motion_knots": 3}, epochs=2)
+    ck = read_checkpoint(tmp_path / "on" / "stage1.pt")
+    assert ck["model"]["pose_knots.weight"].abs().max() > 1e-4
+    assert ck["model"]["trans_knots.weight"].abs().max() > 1e-5
+    dp, dt = _train(subject, tmp_path / "off", model={"motion_knots": 3,
+                                                      "motion_refinement": False}, epochs=1)
+    assert float(dp.abs().max()) == 0.0 and float(dt.abs().max()) == 0.0
+
+
+def test_delayed_start_leaves_poses_untouched_before(subject, tmp_path):
+    """refine_start=3: after 3 epochs (3 x 6 iterations) the poses are the stored ones;
+    one epoch later they have moved."""
+    dp, dt = _train(subject, tmp_path / "r", refine_start=3, stop_after=3 * N_TRAIN)
+    assert float(dp.abs().max()) == 0.0 and float(dt.abs().max()) == 0.0
+    dp, dt = _train(subject, tmp_path / "r2", refine_start=3, stop_after=4 * N_TRAIN)
+    assert float(dp.abs().max()) > 1e-3
+
+
+def test_delayed_start_schedule_and_bad_value():
+    w = torch.nn.Parameter(torch.zeros(4, 3))
+    o = motion_optim([w], 5e-3, epochs=20, start=8)
+    # the paper's steps at 66 and 133 of 200 epochs, over the 12 from epoch 8 on
+    assert o.start_epoch == 8 and sorted(o.scheduler.milestones) == [4, 8]
+    with pytest.raises(ValueError, match="refine_start"):
+        motion_optim([w], 5e-3, epochs=20, start=20)
+
+
+def test_refine_start_past_the_epochs_refused(subject, tmp_path):
+    with pytest.raises(TrainingError, match="refine_start"):
+        train_stage1(subject, tmp_path, TrainConfig(epochs=2, refine_start=2),
+                     AvatarConfig(**MODEL), progress=False)
+
+
+def test_prior_keeps_refined_poses_near_the_estimate(subject, tmp_path):
+    """Without the prior Adam moves every joint by about its learning rate each step (many
+    joints have no visible effect at 48 px); with a strong prior the refined poses stay
+    within a fraction of that of the estimate."""
+    free, free_t = _train(subject, tmp_path / "free")
+    held, held_t = _train(subject, tmp_path / "held", w_pose_prior=100.0)
+    rms = lambda x: float(x.pow(2).mean().sqrt())  # noqa: E731
+    assert rms(free) > 3e-3  # it does move: a few steps of lr 5e-3
+    assert rms(held) < 0.5 * rms(free)
+    assert rms(held_t) < 0.5 * rms(free_t)
+
+
+def test_old_checkpoint_without_knots_option_loads(subject, tmp_path):
+    """A run written before ``motion_knots`` existed (its stored options lack it) loads:
+    the missing option takes its default."""
+    out = tmp_path / "old"
+    _train(subject, out, epochs=1)
+    ck = read_checkpoint(out / "stage1.pt")
+    ck["model_config"].pop("motion_knots")
+    write_checkpoint(out / "stage1.pt", {k: v for k, v in ck.items() if k != "format"})
+    cfg = json.loads((out / "config.json").read_text())
+    cfg["model"].pop("motion_knots")
+    (out / "config.json").write_text(json.dumps(cfg))
+    model, _, _ = load_run(out, stage=1)
+    assert model.config.motion_knots == 0
