@@ -122,13 +122,14 @@ def budget(args) -> dict:
 
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
-REFINE_KEYS = ("w_pose_prior", "refine_start", "refine_depth")
+REFINE_KEYS = ("w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero")
 
 
 def refine_options(args) -> dict:
     """The motion-refinement options of the command line (the rows that refine use them)."""
     return {"w_pose_prior": args.pose_prior, "refine_start": args.refine_start,
-            "refine_depth": not args.no_refine_depth, "motion_knots": args.motion_knots}
+            "refine_depth": not args.no_refine_depth,
+            "refine_mean_zero": args.refine_mean_zero, "motion_knots": args.motion_knots}
 
 
 def configs(row: str, sched: dict, args):
@@ -350,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                    metavar="EPOCH", help="the stage-1 epoch refinement starts at")
     g.add_argument("--no-refine-depth", action="store_true",
                    help="hold the depth along the camera's axis")
+    g.add_argument("--refine-mean-zero", action="store_true",
+                   help="keep the corrections' mean over the frames zero")
     g.add_argument("--motion-knots", type=int, default=AvatarConfig.motion_knots,
                    metavar="N", help="a temporally smooth correction, a knot every N frames")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])

@@ -137,3 +137,29 @@ def test_old_checkpoint_without_knots_option_loads(subject, tmp_path):
     (out / "config.json").write_text(json.dumps(cfg))
     model, _, _ = load_run(out, stage=1)
     assert model.config.motion_knots == 0
+
+
+def test_center_motion_zeroes_the_mean_correction(subject):
+    """After center_motion the corrections (with knots) average to zero over the frames,
+    and each frame's correction differs from before by the same shift."""
+    subj = load_subject(subject, splits=["train"])
+    m = build_model(subj, AvatarConfig(**MODEL, motion_knots=4))
+    est_p, est_t = (x.detach().clone() for x in m.frame_pose(torch.arange(N_TRAIN)))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in m.motion_parameters():
+            p += 0.01 * torch.randn(p.shape, generator=g) + 0.02
+    before_p, before_t = (x.detach().clone() for x in m.frame_pose(torch.arange(N_TRAIN)))
+    m.center_motion(est_p, est_t)
+    p, t = (x.detach() for x in m.frame_pose(torch.arange(N_TRAIN)))
+    assert float((p - est_p).mean(0).abs().max()) < 1e-6
+    assert float((t - est_t).mean(0).abs().max()) < 1e-6
+    shift = before_p - p
+    torch.testing.assert_close(shift, shift[:1].expand_as(shift), atol=1e-6, rtol=0)
+    assert float(shift.abs().max()) > 0.01  # it did move them
+
+
+def test_mean_zero_training_keeps_the_mean(subject, tmp_path):
+    dp, dt = _train(subject, tmp_path / "mz", refine_mean_zero=True, epochs=2)
+    assert float(dp.abs().max()) > 1e-3  # refined
+    assert float(dp.mean(0).abs().max()) < 1e-5 and float(dt.mean(0).abs().max()) < 1e-6

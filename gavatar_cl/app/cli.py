@@ -172,7 +172,8 @@ def _stage_configs(args):
                      scale_warmup_iters=args.scale_warmup, lpips_weights=args.lpips_weights,
                      mask=args.mask, background=args.bg, pose_file=pose_file,
                      w_offset=args.w_offset, w_pose_prior=args.pose_prior,
-                     refine_start=args.refine_start, refine_depth=args.refine_depth)
+                     refine_start=args.refine_start, refine_depth=args.refine_depth,
+                     refine_mean_zero=args.refine_mean_zero)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
                       lpips_weights=args.lpips_weights, w_pose_feature=args.w_pose_feature)
     return tc, c2
@@ -295,6 +296,11 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
                    "(default: yes, the paper's); --no-refine-depth only across it: depth "
                    "trades against body size, so with an estimated body shape it absorbs "
                    "the shape's error")
+    g.add_argument("--refine-mean-zero", action=argparse.BooleanOptionalAction,
+                   default=d1.refine_mean_zero,
+                   help="motion refinement's corrections keep a zero mean over the training "
+                   "frames: a correction shared by every frame is what a change of the avatar "
+                   "would do, so the images cannot pin it (default: no, the paper's)")
     g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
     g.add_argument("--seed", type=int, default=0)
 

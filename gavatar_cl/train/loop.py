@@ -44,6 +44,8 @@ class Optim:
     #: neither the optimizer nor its scheduler steps before this epoch (the scheduler
     #: counts the epochs from it)
     start_epoch: int = 0
+    #: called after each of its steps (e.g. to project the parameters onto a constraint)
+    after_step: Callable[[], None] | None = None
 
 
 def milestones(epochs: int) -> list[int]:
@@ -164,6 +166,8 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
                 for g in o.optimizer.param_groups:
                     g["lr"] *= ramp
                 o.optimizer.step()
+                if o.after_step is not None:
+                    o.after_step()
                 for g, lr in zip(o.optimizer.param_groups, saved, strict=True):
                     g["lr"] = lr  # the scheduler's state stays as if unramped
             t3 = time.perf_counter()

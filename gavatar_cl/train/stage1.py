@@ -59,6 +59,9 @@ class TrainConfig:
     #: absorbs the shape's error, and the avatar is then the wrong size wherever it is
     #: placed at its true depth (novel poses)
     refine_depth: bool = True
+    #: motion refinement's corrections keep a zero mean over the training frames
+    #: (:meth:`~gavatar_cl.avatar.model.AvatarModel.center_motion`; False: the paper's)
+    refine_mean_zero: bool = False
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -205,6 +208,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                                        train_cfg.refine_start))
         except ValueError as exc:
             raise TrainingError(str(exc)) from None
+        if train_cfg.refine_mean_zero:
+            optims[-1].after_step = lambda: model.center_motion(est_pose, est_trans)
     prior = train_cfg.w_pose_prior if model_cfg.motion_refinement else 0.0
     iters_per_epoch = -(-n // (train_cfg.batch_size * dist.world))
     total = e * iters_per_epoch
@@ -220,7 +225,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             f"{'on' if model_cfg.motion_refinement else 'off'}"
             + (f" (from epoch {train_cfg.refine_start}, prior weight "
                f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
-               + ("" if train_cfg.refine_depth else ", depth held") + ")"
+               + ("" if train_cfg.refine_depth else ", depth held")
+               + (", zero-mean corrections" if train_cfg.refine_mean_zero else "") + ")"
                if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
