@@ -122,13 +122,13 @@ def budget(args) -> dict:
 
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
-REFINE_KEYS = ("w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero")
+REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero")
 
 
 def refine_options(args) -> dict:
     """The motion-refinement options of the command line (the rows that refine use them)."""
-    return {"w_pose_prior": args.pose_prior, "refine_start": args.refine_start,
-            "refine_depth": not args.no_refine_depth,
+    return {"lr_pose": args.lr_pose, "w_pose_prior": args.pose_prior,
+            "refine_start": args.refine_start, "refine_depth": not args.no_refine_depth,
             "refine_mean_zero": args.refine_mean_zero, "motion_knots": args.motion_knots}
 
 
@@ -195,6 +195,22 @@ def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(torch.rad2deg(torch.acos(((tr - 1) / 2).clamp(-1, 1))).mean())
 
 
+@torch.no_grad()
+def _vertex_error_cm(model, pose, trans, true_pose, true_trans, chunk: int = 16) -> float:
+    """Mean distance (cm) of the posed body's vertices from the truth's (the run's body
+    for both: the pose error as it shows on the surface, where a twist about a bone that
+    the images cannot see counts little)."""
+    total, count = 0.0, 0
+    for s in range(0, len(pose), chunk):
+        sl = slice(s, s + chunk)
+        a = model.body.pose(kinematics.axis_angle_to_matrix(pose[sl]), backend="torch")
+        b = model.body.pose(kinematics.axis_angle_to_matrix(true_pose[sl]), backend="torch")
+        d = (a.vertices + trans[sl, None]) - (b.vertices + true_trans[sl, None])
+        total += float(d.norm(dim=-1).sum())
+        count += d.shape[0] * d.shape[1]
+    return 100 * total / count
+
+
 def pose_error(run: Path) -> dict | None:
     """The training poses against the truth: mean rotation error (degrees) over the joints
     the estimate got wrong (those whose stored rotation differs from the truth in some
@@ -221,6 +237,8 @@ def pose_error(run: Path) -> dict | None:
            "refined_trans_cm": float(100 * (rt - tt).norm(dim=-1).mean()),
            # the mean error (world axes): a drift shared by every frame, e.g. in depth
            "refined_trans_bias_cm": [round(float(v), 2) for v in 100 * (rt - tt).mean(0)]}
+    out["stored_vertex_cm"] = _vertex_error_cm(model, sp, st, tp, tt)
+    out["refined_vertex_cm"] = _vertex_error_cm(model, rp, rt, tp, tt)
     if not wrong.all():  # joints the estimate has right: how far refinement moved them
         out["other_joints"] = int((~wrong).sum())
         out["other_refined_deg"] = _angle_deg(rp[:, ~wrong], tp[:, ~wrong])
@@ -345,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="score the first N frames of each split (default: all)")
     g = p.add_argument_group("motion refinement of the rows that refine (full, "
                              "no_stage2, no_regularisers; see gavatar train --help)")
+    g.add_argument("--lr-pose", type=float, default=TrainConfig.lr_pose,
+                   help="the poses' learning rate (default the paper's)")
     g.add_argument("--pose-prior", type=float, default=TrainConfig.w_pose_prior,
                    metavar="W", help="pull toward the estimated poses (default: none)")
     g.add_argument("--refine-start", type=int, default=TrainConfig.refine_start,
@@ -408,8 +428,8 @@ def main(argv: list[str] | None = None) -> int:
     d["notes"].append(f"Motion refinement moves a training frame's pose only when the frame "
                       f"is in the batch: {sched['epochs'] - ro['refine_start']} SparseAdam "
                       f"steps per frame here (one per stage-1 epoch from epoch "
-                      f"{ro['refine_start']}, lr 5e-3 falling x0.1 twice), against the "
-                      f"paper's 200"
+                      f"{ro['refine_start']}, lr {ro['lr_pose']:g} falling x0.1 twice), "
+                      f"against the paper's 200"
                       + (f"; the knots (one every {ro['motion_knots']} frames) move with "
                          f"every frame beside them" if ro["motion_knots"] else "")
                       + "; the pose-error column shows how far they went.")

@@ -285,6 +285,11 @@ def _ablation_columns(d: dict) -> list[Col]:
                     lambda r: None if not r.get("pose_error") else
                     f"{r['pose_error']['stored_deg']:.2f} -> {r['pose_error']['refined_deg']:.2f}",
                     short="pose err deg"))
+    cols.append(Col("train surface error cm (stored -> after stage 1)",
+                    lambda r: None if not (r.get("pose_error") or {}).get("refined_vertex_cm")
+                    else f"{r['pose_error']['stored_vertex_cm']:.2f} -> "
+                         f"{r['pose_error']['refined_vertex_cm']:.2f}",
+                    short="surf err cm"))
     return cols
 
 
@@ -294,4 +299,6 @@ ABLATION = Table(
     note="(frame / box: over the whole frame / over the subject's bounding box; test: "
          "estimated test poses refined with the avatar frozen; novel pose: the true poses; "
          "unrefined: the test poses as estimated; pose error: the training poses' mean "
-         "rotation error against the truth over the joints the estimate got wrong)")
+         "rotation error against the truth over the joints the estimate got wrong; surface "
+         "error: the posed body's mean vertex distance from the truth's, translation "
+         "included)")
