@@ -286,8 +286,8 @@ def _ablation_columns(d: dict) -> list[Col]:
                     f"{r['pose_error']['stored_deg']:.2f} -> {r['pose_error']['refined_deg']:.2f}",
                     short="pose err deg"))
     cols.append(Col("train surface error cm (stored -> after stage 1)",
-                    lambda r: None if not (r.get("pose_error") or {}).get("refined_vertex_cm")
-                    else f"{r['pose_error']['stored_vertex_cm']:.2f} -> "
+                    lambda r: None if (r.get("pose_error") or {}).get("refined_vertex_cm")
+                    is None else f"{r['pose_error']['stored_vertex_cm']:.2f} -> "
                          f"{r['pose_error']['refined_vertex_cm']:.2f}",
                     short="surf err cm"))
     return cols
