@@ -296,6 +296,12 @@ def test_ablation_quick(tmp_path, report):
     assert rows["true_poses"]["pose_error"]["stored_deg"] < 1e-3
     err = rows["full"]["pose_error"]  # the stored poses are estimates (4 degrees RMS)
     assert err["stored_deg"] > 1.0 and 0 < err["joints"] <= 30 and err["stored_trans_cm"] > 0.5
+    assert err["stored_vertex_cm"] > 0.5 and err["refined_vertex_cm"] > 0
+    assert rows["no_motion_refinement"]["pose_error"]["refined_vertex_cm"] == pytest.approx(
+        err["stored_vertex_cm"])  # nothing refined: the surface stays where it was
+    assert d["motion_refinement"] == {"lr_pose": 5e-3, "w_pose_prior": 0.0, "refine_start": 0,
+                                      "refine_depth": True, "refine_mean_zero": False,
+                                      "motion_knots": 0}  # the paper's unless asked
     t = d["targets"]["box"]
     assert t["motion_refinement_recovers_half"]["gap_db"] == pytest.approx(
         rows["true_poses"]["scores"]["novel_pose"]["box"]["psnr"]
