@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from gavatar_cl.app.cli import main
 from gavatar_cl.avatar import AvatarConfig
 from gavatar_cl.data import load_subject
 from gavatar_cl.data.dataset import POSE_FILE, TRUE_POSE_FILE
@@ -163,3 +164,18 @@ def test_mean_zero_training_keeps_the_mean(subject, tmp_path):
     dp, dt = _train(subject, tmp_path / "mz", refine_mean_zero=True, epochs=2)
     assert float(dp.abs().max()) > 1e-3  # refined
     assert float(dp.mean(0).abs().max()) < 1e-5 and float(dt.mean(0).abs().max()) < 1e-6
+
+
+def test_cli_options_reach_the_run(subject, tmp_path):
+    """gavatar train's refinement options are stored in the run's config.json."""
+    run = tmp_path / "cli"
+    assert main(["train", "--data", str(subject), "--out", str(run), "--stage", "1",
+                 "--epochs", "2", "--query-res", "64", "--feat-channels", "16",
+                 "--feat-res", "32", "--mlp-width", "32", "--mlp-depth", "3",
+                 "--mlp-skip", "2", "--pose-prior", "0.01", "--refine-start", "1",
+                 "--no-refine-depth", "--refine-mean-zero", "--motion-knots", "4",
+                 "--ckpt-every", "0", "--quiet"]) == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["train"]["w_pose_prior"] == 0.01 and cfg["train"]["refine_start"] == 1
+    assert cfg["train"]["refine_depth"] is False and cfg["train"]["refine_mean_zero"] is True
+    assert cfg["model"]["motion_knots"] == 4 and cfg["model"]["motion_refinement"] is True
