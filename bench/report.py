@@ -239,7 +239,13 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("ssim", ssim_section, False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
-            ("pareto", pareto_section, False), ("ablation", ablation_section, False)]
+            ("pareto", pareto_section, False), ("ablation", ablation_section, False),
+            ("ablation_refine", lambda d: ["Motion refinement with its controls (the prior, "
+                                           "the delayed start, the depth held, zero-mean "
+                                           "corrections):", ""] + ablation_section(d), False),
+            ("ablation_stage2", lambda d: ["The hard subject training on exercises "
+                                           "(`--train-motion exercise`), stage 2 against "
+                                           "stage 1:", ""] + ablation_section(d), False)]
 
 
 def block() -> str:
