@@ -245,7 +245,10 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
                                            "corrections):", ""] + ablation_section(d), False),
             ("ablation_stage2", lambda d: ["The hard subject training on exercises "
                                            "(`--train-motion exercise`), stage 2 against "
-                                           "stage 1:", ""] + ablation_section(d), False)]
+                                           "stage 1:", ""] + ablation_section(d), False),
+            ("ablation_demo", lambda d: ["At the demo's budget (the exercise subject, "
+                                         "refinement with its controls):", ""]
+             + ablation_section(d), False)]
 
 
 def block() -> str:
