@@ -48,12 +48,51 @@
 #endif
 #if VEC == 16
 #define floatV float16
-#define VLOAD vload16
-#define VSTORE vstore16
 #else
 #define floatV float8
+#endif
+#ifndef CLANG_BUILTINS
+#define CLANG_BUILTINS 0
+#endif
+/* PoCL's distro builds call fma, vloadN and vstoreN out of line, passing each vector
+ * through memory: that was most of these kernels' time. With PoCL's clang
+ * (-DCLANG_BUILTINS=1) they are the compiler's: an element-wise fma (the same fused
+ * operation, so the same bits) and plain vector accesses through a 4-byte-aligned vector
+ * type (an unaligned load or store). Elsewhere the OpenCL builtins. */
+#if CLANG_BUILTINS
+/* lane by lane with the scalar builtin, which the compiler joins into one vector fma */
+#define FMA_LANE(i) r.s##i = __builtin_fmaf(a.s##i, b.s##i, c.s##i)
+inline floatV fmaV(const floatV a, const floatV b, const floatV c)
+{
+    floatV r;
+    FMA_LANE(0); FMA_LANE(1); FMA_LANE(2); FMA_LANE(3);
+    FMA_LANE(4); FMA_LANE(5); FMA_LANE(6); FMA_LANE(7);
+#if VEC == 16
+    FMA_LANE(8); FMA_LANE(9); FMA_LANE(a); FMA_LANE(b);
+    FMA_LANE(c); FMA_LANE(d); FMA_LANE(e); FMA_LANE(f);
+#endif
+    return r;
+}
+#define FMA(a, b, c) fmaV(a, b, c)
+#else
+#define FMA(a, b, c) fma(a, b, c)
+#endif
+#if CLANG_BUILTINS
+typedef float floatV_u __attribute__((ext_vector_type(VEC), aligned(4)));
+#define VLOAD(i, p) (*(const floatV_u *)((p) + (i) * VEC))
+#define VLOAD_G(i, p) (*(__global const floatV_u *)((p) + (i) * VEC))
+#define VSTORE(v, i, p) (*(floatV_u *)((p) + (i) * VEC) = (v))
+#define VSTORE_G(v, i, p) (*(__global floatV_u *)((p) + (i) * VEC) = (v))
+#elif VEC == 16
+#define VLOAD vload16
+#define VLOAD_G vload16
+#define VSTORE vstore16
+#define VSTORE_G vstore16
+#else
 #define VLOAD vload8
+#define VLOAD_G vload8
 #define VSTORE vstore8
+#define VSTORE_G vstore8
 #endif
 #ifndef RUN
 #define RUN 1       /* vectors per work-item */
@@ -63,7 +102,7 @@
 /* row[start .. start + VEC) with 0 for the lanes outside [0, W) (the zero padding) */
 inline floatV load_row(__global const float *row, const int start, const int W)
 {
-    if (start >= 0 && start + VEC <= W) return VLOAD(0, row + start);
+    if (start >= 0 && start + VEC <= W) return VLOAD_G(0, row + start);
     float t[VEC];
     for (int j = 0; j < VEC; ++j) {
         const int x = start + j;
@@ -75,7 +114,7 @@ inline floatV load_row(__global const float *row, const int start, const int W)
 /* the first n (1..VEC) lanes of v to p */
 inline void store_row(const floatV v, __global float *p, const int n)
 {
-    if (n >= VEC) { VSTORE(v, 0, p); return; }
+    if (n >= VEC) { VSTORE_G(v, 0, p); return; }
     float t[VEC];
     VSTORE(v, 0, t);
     for (int j = 0; j < n; ++j) p[j] = t[j];
@@ -96,14 +135,14 @@ __kernel void ssim_hpass(const int W, const int H, __global const float *a,
             const floatV va = load_row(a + off, x0 + k - HALF, W);
             const floatV vb = load_row(b + off, x0 + k - HALF, W);
             const floatV wk = (floatV)(w[k]);
-            sa = fma(wk, va, sa);
-            sb = fma(wk, vb, sb);
-            saa = fma(wk, va * va, saa);
-            sbb = fma(wk, vb * vb, sbb);
-            sab = fma(wk, va * vb, sab);
+            sa = FMA(wk, va, sa);
+            sb = FMA(wk, vb, sb);
+            saa = FMA(wk, va * va, saa);
+            sbb = FMA(wk, vb * vb, sbb);
+            sab = FMA(wk, va * vb, sab);
         }
         const size_t i = off + x0;
-        const int n = min(VEC, W - x0);
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
         store_row(sa, h + i, n);
         store_row(sb, h + np + i, n);
         store_row(saa, h + 2 * np + i, n);
@@ -123,18 +162,18 @@ __kernel void ssim_vpass(const int W, const int H, __global const float *h,
         if (x0 >= W) return;
         const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
         const size_t np = plane * get_global_size(2);
-        const int n = min(VEC, W - x0);
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
         floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
         for (int k = 0; k < WIN; ++k) {
             const int yy = y + k - HALF;
             if (yy < 0 || yy >= H) continue;      /* zero padding (the same for all lanes) */
             const size_t j = base + (size_t)yy * W;
             const floatV wk = (floatV)(w[k]);
-            mu_a = fma(wk, load_row(h + j, 0, n), mu_a);
-            mu_b = fma(wk, load_row(h + np + j, 0, n), mu_b);
-            eaa = fma(wk, load_row(h + 2 * np + j, 0, n), eaa);
-            ebb = fma(wk, load_row(h + 3 * np + j, 0, n), ebb);
-            eab = fma(wk, load_row(h + 4 * np + j, 0, n), eab);
+            mu_a = FMA(wk, load_row(h + j, 0, n), mu_a);
+            mu_b = FMA(wk, load_row(h + np + j, 0, n), mu_b);
+            eaa = FMA(wk, load_row(h + 2 * np + j, 0, n), eaa);
+            ebb = FMA(wk, load_row(h + 3 * np + j, 0, n), ebb);
+            eab = FMA(wk, load_row(h + 4 * np + j, 0, n), eab);
         }
         const floatV a1 = 2.f * mu_a * mu_b + SSIM_C1;
         const floatV a2 = 2.f * (eab - mu_a * mu_b) + SSIM_C2;
@@ -190,13 +229,13 @@ __kernel void ssim_hpass_grad(const int W, const int H, __global const float *co
         for (int k = 0; k < WIN; ++k) {
             const int xs = x0 + k - HALF;
             const floatV wk = (floatV)(w[k]);
-            s0 = fma(wk, load_row(coef + off, xs, W), s0);
-            s1 = fma(wk, load_row(coef + np + off, xs, W), s1);
-            s2 = fma(wk, load_row(coef + 2 * np + off, xs, W), s2);
-            s3 = fma(wk, load_row(coef + 3 * np + off, xs, W), s3);
+            s0 = FMA(wk, load_row(coef + off, xs, W), s0);
+            s1 = FMA(wk, load_row(coef + np + off, xs, W), s1);
+            s2 = FMA(wk, load_row(coef + 2 * np + off, xs, W), s2);
+            s3 = FMA(wk, load_row(coef + 3 * np + off, xs, W), s3);
         }
         const size_t i = off + x0;
-        const int n = min(VEC, W - x0);
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
         store_row(s0, hc + i, n);
         store_row(s1, hc + np + i, n);
         store_row(s2, hc + 2 * np + i, n);
@@ -216,17 +255,17 @@ __kernel void ssim_vpass_grad(const int W, const int H, const int C,
         if (x0 >= W) return;
         const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
         const size_t np = plane * get_global_size(2);
-        const int n = min(VEC, W - x0);
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
         floatV v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
         for (int k = 0; k < WIN; ++k) {
             const int yy = y + k - HALF;
             if (yy < 0 || yy >= H) continue;
             const size_t j = base + (size_t)yy * W;
             const floatV wk = (floatV)(w[k]);
-            v0 = fma(wk, load_row(hc + j, 0, n), v0);
-            v1 = fma(wk, load_row(hc + np + j, 0, n), v1);
-            v2 = fma(wk, load_row(hc + 2 * np + j, 0, n), v2);
-            v3 = fma(wk, load_row(hc + 3 * np + j, 0, n), v3);
+            v0 = FMA(wk, load_row(hc + j, 0, n), v0);
+            v1 = FMA(wk, load_row(hc + np + j, 0, n), v1);
+            v2 = FMA(wk, load_row(hc + 2 * np + j, 0, n), v2);
+            v3 = FMA(wk, load_row(hc + 3 * np + j, 0, n), v3);
         }
         const size_t i = base + (size_t)y * W;
         const floatV gi = (floatV)(g[p / C]);
