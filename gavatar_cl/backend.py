@@ -44,7 +44,9 @@ class Stages:
     ``(image, final_T, n_contrib)``; ``radix_sort(keys, values, key_bits=None)`` ->
     ``(keys, values)``; ``lbs(points, weights_idx, weights, transforms, rotations=None)`` ->
     ``posed`` or ``(posed, posed_rotations)``; ``ssim(a, b)`` -> mean SSIM ``[B]`` of images
-    ``[B, C, H, W]`` (the training loss's D-SSIM term).
+    ``[B, C, H, W]``; ``photometric(pred, gt)`` -> ``(ssim, l1_sum, sq_err_sum)``, each
+    ``[B]``: the training loss's D-SSIM and L1 terms and the squared error of
+    ``pred.clamp(0, 1)`` for its PSNR, from one pass (``gavatar_cl.ops.ssim.photometric``).
 
     ``pipeline(fn)`` wraps a function that calls several stages, so that tensors from
     another torch device cross to where the backend computes once around all of them,
@@ -58,6 +60,7 @@ class Stages:
     radix_sort: Callable
     lbs: Callable
     ssim: Callable
+    photometric: Callable
     pipeline: Callable[[Callable], Callable]
 
 
@@ -65,10 +68,12 @@ _STAGES = {
     "opencl": Stages(project=_ops_project.project, bin_gaussians=_ops_bin.bin_gaussians,
                      blend=_ops_blend.blend, radix_sort=_ops_sort.radix_sort,
                      lbs=_ops_lbs.lbs, ssim=_ops_ssim.ssim,
+                     photometric=_ops_ssim.photometric,
                      pipeline=_ops_pipeline.pipeline),
     "torch": Stages(project=_ref_project.project, bin_gaussians=_ref_bin.bin_gaussians,
                     blend=_ref_blend.blend, radix_sort=_ref_sort.radix_sort,
-                    lbs=_ref_lbs.lbs, ssim=_ref_ssim.ssim, pipeline=_ref_pipeline.pipeline),
+                    lbs=_ref_lbs.lbs, ssim=_ref_ssim.ssim,
+                    photometric=_ref_ssim.photometric, pipeline=_ref_pipeline.pipeline),
 }
 
 

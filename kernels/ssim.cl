@@ -21,16 +21,25 @@
  *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W))
  *   out: m[P,H,W] (the SSIM map); with COEF, coef[4,P,H,W]: d(mean SSIM)/d of
  *        mu_a, mu_b, E[a a] (= that of E[b b]) and E[a b] at each pixel
- * ssim_rowsum      global (H, P), any local size: rows[P,H] = sum over x of m, in order.
- * ssim_mean        global (B), any local size: out[B] = sum of the C*H row sums * inv_count.
+ * ssim_rowsum      global (H, P), any local size: rows[P,H] = sum over x of m, in order;
+ *   with STATS (training's photometric loss: one pass over a and b for all its terms) also
+ *   rows[P*H + ...] = sum of |a - b| and rows[2*P*H + ...] = sum of (clamp(a, 0, 1) - b)^2
+ *   over the row, in order. in: m[P,H,W], a, b (read only with STATS).
+ * ssim_mean        global (B), any local size: out[B] = sum of the C*H row sums * inv_count;
+ *   with STATS also out[B + b] and out[2B + b]: the image's sums of the other two (no
+ *   scaling), over its rows in order.
  * ssim_hpass_grad  global (XV / RUN, H, P): hc[4,P,H,W] = the horizontal pass of coef (the window
  *   is symmetric, so the transposed filter is the filter; zero padding again).
  * ssim_vpass_grad  global (XV / RUN, H, P): da = g[b] (V mu_a + 2 a V E + b V Eab), with GRAD_B
- *   also db = g[b] (V mu_b + 2 b V E + a V Eab), V the vertical pass of hc.
- *   in : hc[4,P,H,W], a, b, g[B] (dL/d out), w, C (planes per image); out: da, db.
+ *   also db = g[b] (V mu_b + 2 b V E + a V Eab), V the vertical pass of hc; with L1 the sum
+ *   of |a - b|'s gradient is added after: da += gl[b] sign(a - b), db -= gl[b] sign(a - b)
+ *   (torch's terms, summed as autograd sums them: the same bits).
+ *   in : hc[4,P,H,W], a, b, g[B] (dL/d out), gl[B] (dL/d the |a - b| sum, read with L1),
+ *        w, C (planes per image); out: da, db.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
- * GRAD_B, VEC, RUN. What limits it: memory traffic (each pass writes 4..5 maps that the next reads).
+ * GRAD_B, STATS, L1, VEC, RUN. What limits it: each pass writes 4..5 maps that the next
+ * reads (~16 MB of traffic a 3x256x256 forward) and the taps' fmas (55 a pixel a pass).
  */
 
 #ifndef WIN
@@ -42,14 +51,24 @@
 #ifndef GRAD_B
 #define GRAD_B 0
 #endif
+#ifndef STATS
+#define STATS 0
+#endif
+#ifndef L1
+#define L1 0
+#endif
 #define HALF (WIN / 2)
 #ifndef VEC
 #define VEC 8       /* pixels per vector: 8 or 16 */
 #endif
 #if VEC == 16
 #define floatV float16
+#define intV int16
+#define as_floatV as_float16
 #else
 #define floatV float8
+#define intV int8
+#define as_floatV as_float8
 #endif
 #ifndef CLANG_BUILTINS
 #define CLANG_BUILTINS 0
@@ -195,14 +214,29 @@ __kernel void ssim_vpass(const int W, const int H, __global const float *h,
 }
 
 __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
+                          __global const float *a, __global const float *b,
                           __global float *rows)
 {
     const int y = get_global_id(0), p = get_global_id(1);
     if (y >= H) return;
-    __global const float *row = m + ((size_t)p * H + y) * W;
+    const size_t r = (size_t)p * H + y;
+    __global const float *row = m + r * W;
     float s = 0.f;
     for (int x = 0; x < W; ++x) s += row[x];
-    rows[(size_t)p * H + y] = s;
+    rows[r] = s;
+#if STATS
+    const size_t nr = (size_t)get_global_size(1) * H;
+    __global const float *ra = a + r * W, *rb = b + r * W;
+    float l1 = 0.f, se = 0.f;
+    for (int x = 0; x < W; ++x) {
+        const float d = ra[x] - rb[x];
+        const float c = (ra[x] < 0.f ? 0.f : (ra[x] > 1.f ? 1.f : ra[x])) - rb[x];
+        l1 += fabs(d);
+        se += c * c;
+    }
+    rows[nr + r] = l1;
+    rows[2 * nr + r] = se;
+#endif
 }
 
 __kernel void ssim_mean(const int rows_per_image, const float inv_count,
@@ -213,6 +247,16 @@ __kernel void ssim_mean(const int rows_per_image, const float inv_count,
     float s = 0.f;
     for (int k = 0; k < rows_per_image; ++k) s += r[k];
     out[bi] = s * inv_count;
+#if STATS
+    const size_t nb = get_global_size(0), nr = nb * rows_per_image;
+    float l1 = 0.f, se = 0.f;
+    for (int k = 0; k < rows_per_image; ++k) {
+        l1 += r[nr + k];
+        se += r[2 * nr + k];
+    }
+    out[nb + bi] = l1;
+    out[2 * nb + bi] = se;
+#endif
 }
 
 __kernel void ssim_hpass_grad(const int W, const int H, __global const float *coef,
@@ -246,7 +290,8 @@ __kernel void ssim_hpass_grad(const int W, const int H, __global const float *co
 __kernel void ssim_vpass_grad(const int W, const int H, const int C,
                               __global const float *hc, __global const float *a,
                               __global const float *b, __global const float *g,
-                              __constant float *w, __global float *da, __global float *db)
+                              __global const float *gl, __constant float *w,
+                              __global float *da, __global float *db)
 {
     const int y = get_global_id(1), p = get_global_id(2);
     if (y >= H) return;
@@ -270,9 +315,24 @@ __kernel void ssim_vpass_grad(const int W, const int H, const int C,
         const size_t i = base + (size_t)y * W;
         const floatV gi = (floatV)(g[p / C]);
         const floatV va = load_row(a + i, 0, n), vb = load_row(b + i, 0, n);
-        store_row(gi * (v0 + 2.f * va * v2 + vb * v3), da + i, n);
+        floatV ga = gi * (v0 + 2.f * va * v2 + vb * v3);
     #if GRAD_B
-        store_row(gi * (v1 + 2.f * vb * v2 + va * v3), db + i, n);
+        floatV gb = gi * (v1 + 2.f * vb * v2 + va * v3);
+    #endif
+    #if L1
+        /* torch's sign: -1, 0 or 1 (0 where a == b; a comparison's true lane is all ones,
+         * so masking 1.0's bits with it gives 1.0 or 0), times the sum's gradient */
+        const floatV d = va - vb, gli = (floatV)(gl[p / C]);
+        const intV one = (intV)(0x3f800000);
+        const floatV sl = gli * (as_floatV((d > 0.f) & one) - as_floatV((d < 0.f) & one));
+        ga = ga + sl;
+    #if GRAD_B
+        gb = gb - sl;
+    #endif
+    #endif
+        store_row(ga, da + i, n);
+    #if GRAD_B
+        store_row(gb, db + i, n);
     #endif
     }
 }

@@ -127,11 +127,12 @@ def test_resume_reproduces_uninterrupted_run(subject, tmp_path):
 
 def test_nan_loss_stops_with_clear_error(subject, tmp_path, monkeypatch):
     def nan_ssim(a, b):
-        return torch.full((a.shape[0],), float("nan"))
+        s, l1, se = backend.stages("torch").photometric(a, b)
+        return s * float("nan"), l1, se
 
-    # the D-SSIM term comes from the backend registry's ssim stage (train/losses.py)
+    # the D-SSIM term comes from the backend registry's photometric stage (train/losses.py)
     monkeypatch.setattr(losses, "stages", lambda be=None: dataclasses.replace(
-        backend.stages(be), ssim=nan_ssim))
+        backend.stages(be), photometric=nan_ssim))
     with pytest.raises(TrainingError, match="iteration 0.*dssim.*last good checkpoint: none"):
         train_stage1(subject, tmp_path, _cfg(), AvatarConfig(**MODEL), progress=False)
 

@@ -311,6 +311,14 @@ def test_ssim(oclgrind, layout, shape, grad_b):
     oclgrind.run(ssim_tests.test_matches_torch_twin, shape, grad_b)
 
 
+@pytest.mark.parametrize("grad_b", [False, True])
+def test_photometric(oclgrind, layout, grad_b):
+    """The photometric pass's variants (STATS sums, the L1 gradient in the backward) in
+    each layout."""
+    oclgrind.run(ssim_tests.test_photometric_sums_against_float64, (2, 1, 9, 13))
+    oclgrind.run(ssim_tests.test_photometric_gradient_is_torchs, (1, 2, 11, 17), grad_b)
+
+
 def test_ssim_repeatable(oclgrind):
     a, x = ssim_tests._images(1, 3, 12, 20, seed=3)
     runs = [oclgrind.run(ssim_tests._run, ssim_tests.cl_ssim, a, x, True) for _ in range(2)]

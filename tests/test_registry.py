@@ -124,7 +124,7 @@ def test_every_backend_has_every_stage_with_one_signature():
         assert getattr(table["opencl"], field).__module__.startswith("gavatar_cl.ops.")
         assert getattr(table["torch"], field).__module__.startswith("gavatar_cl.reference.")
     assert STAGE_NAMES == ["project", "bin_gaussians", "blend", "radix_sort", "lbs", "ssim",
-                           "pipeline"]
+                           "photometric", "pipeline"]
 
 
 def test_stages_follow_the_backend_in_force(monkeypatch):

@@ -14,7 +14,11 @@ from gavatar_cl.reference.ssim import ssim  # noqa: F401  (the metric is the tor
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """PSNR in dB of images in [0, 1] ([..., 3, H, W]), one value per leading index."""
-    mse = ((a - b) ** 2).flatten(-3).mean(-1)
+    return psnr_from_mse(((a - b) ** 2).flatten(-3).mean(-1))
+
+
+def psnr_from_mse(mse: torch.Tensor) -> torch.Tensor:
+    """PSNR in dB of images in [0, 1] from their mean squared errors."""
     return -10 * torch.log10(mse.clamp_min(1e-12))
 
 

@@ -3,7 +3,9 @@
 The same function as the torch twin ``gavatar_cl.reference.ssim.ssim`` (11x11 Gaussian
 window of sigma 1.5 applied separably, zero padding, C1 = 0.01^2, C2 = 0.03^2): the mean
 SSIM per image, differentiable in both images. Forward and backward are fixed-order sums
-(no atomics): bitwise identical from run to run on one device.
+(no atomics): bitwise identical from run to run on one device. :func:`photometric` is
+training's loss pass: the SSIM with the L1 sum and the squared error (for PSNR) from the same
+launches, and the L1 gradient added in the SSIM's backward kernel.
 """
 
 from __future__ import annotations
@@ -42,64 +44,102 @@ def _shape(rt: Runtime, w: int, h: int, p: int):
     return (round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1), {"VEC": VEC_GPU, "RUN": 1}
 
 
+def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: bool):
+    """The forward launches: (out [B] mean SSIM, or [3, B] with ``stats``: also the sums
+    of |a - b| and of (clamp(a, 0, 1) - b)^2 per image; the backward's pooled coefficient
+    buffer or None; the window's buffer)."""
+    rt = get_runtime()
+    bsz, c, h, w = a.shape
+    p = bsz * c
+    inv = f32(1.0 / (c * h * w))
+    out = torch.empty((3, bsz) if stats else (bsz,))
+    wts = rt.alloc(4 * window)
+    cl.enqueue_copy(rt.queue, wts, gauss_window(window).numpy())
+    gs, ls, layout = _shape(rt, w, h, p)
+    var = {"WIN": window, "COEF": int(grad), "STATS": int(stats), **layout}
+    with Transfer(rt) as tr:
+        ba, bb = tr.input(a.detach()), tr.input(b.detach())
+        hbuf = rt.alloc(4 * 5 * p * h * w)
+        mbuf = rt.alloc(4 * p * h * w)
+        coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
+        rows = rt.alloc(4 * (3 if stats else 1) * p * h)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
+                  ba, bb, wts, hbuf)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
+                  hbuf, wts, inv, mbuf, coef)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
+                  i32(h), mbuf, ba, bb, rows)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_mean", var), (bsz,), None, i32(c * h),
+                  inv, rows, tr.output(out))
+    # coef: a pooled device buffer, back to the pool when the autograd context goes
+    return out, (coef if grad else None), wts
+
+
+def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
+    """da, db (None where not needed) for dL/d mean SSIM ``g`` [B] and dL/d the |a - b|
+    sums ``gl`` [B] (None: not part of the loss)."""
+    a, b = ctx.saved_tensors
+    need_a, need_b = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+    rt = get_runtime()
+    bsz, c, h, w = a.shape
+    p = bsz * c
+    # d/db is d/da with the images' roles swapped: one pass gives both
+    da = torch.empty_like(a)
+    db = torch.empty_like(b) if need_b else None
+    gs, ls, layout = _shape(rt, w, h, p)
+    var = {"WIN": ctx.window, "GRAD_B": int(need_b), "L1": int(gl is not None), **layout}
+    g = torch.zeros(bsz) if g is None else g.detach().to(torch.float32).contiguous()
+    with Transfer(rt) as tr:
+        hc = rt.alloc(4 * 4 * p * h * w)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
+                  i32(h), ctx.coef, ctx.wts, hc)
+        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
+                  i32(h), i32(c), hc, tr.input(a.detach()), tr.input(b.detach()),
+                  tr.input(g),
+                  rt.dummy if gl is None else
+                  tr.input(gl.detach().to(torch.float32).contiguous()),
+                  ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
+    return (da if need_a else None), db
+
+
 class _SSIM(torch.autograd.Function):
     """float32 contiguous CPU images a, b [B,C,H,W] -> mean SSIM [B]."""
 
     @staticmethod
     def forward(ctx, a, b, window: int):
-        rt = get_runtime()
-        bsz, c, h, w = a.shape
-        p = bsz * c
         grad = a.requires_grad or b.requires_grad
-        inv = f32(1.0 / (c * h * w))
-        out = torch.empty(bsz)
-        coef_keep = None
-        wts = rt.alloc(4 * window)
-        cl.enqueue_copy(rt.queue, wts, gauss_window(window).numpy())
-        gs, ls, layout = _shape(rt, w, h, p)
-        var = {"WIN": window, "COEF": int(grad), **layout}
-        with Transfer(rt) as tr:
-            hbuf = rt.alloc(4 * 5 * p * h * w)
-            mbuf = rt.alloc(4 * p * h * w)
-            coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
-            rows = rt.alloc(4 * p * h)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
-                      tr.input(a.detach()), tr.input(b.detach()), wts, hbuf)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
-                      hbuf, wts, inv, mbuf, coef)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
-                      i32(h), mbuf, rows)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_mean", var), (bsz,), None, i32(c * h),
-                      inv, rows, tr.output(out))
-            if grad:
-                coef_keep = coef  # a pooled device buffer, back to the pool with ctx
-        ctx.coef, ctx.wts, ctx.window = coef_keep, wts, window
+        out, ctx.coef, ctx.wts = _forward(a, b, window, grad, stats=False)
+        ctx.window = window
         ctx.save_for_backward(a, b)
         return out
 
     @staticmethod
     def backward(ctx, g):
-        a, b = ctx.saved_tensors
-        need_a, need_b = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        if not (need_a or need_b):
+        if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
             return None, None, None
-        rt = get_runtime()
-        bsz, c, h, w = a.shape
-        p = bsz * c
-        # d/db is d/da with the images' roles swapped: one pass gives both
-        da = torch.empty_like(a)
-        db = torch.empty_like(b) if need_b else None
-        gs, ls, layout = _shape(rt, w, h, p)
-        var = {"WIN": ctx.window, "GRAD_B": int(need_b), **layout}
-        with Transfer(rt) as tr:
-            hc = rt.alloc(4 * 4 * p * h * w)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
-                      i32(h), ctx.coef, ctx.wts, hc)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
-                      i32(h), i32(c), hc, tr.input(a.detach()), tr.input(b.detach()),
-                      tr.input(g.detach().to(torch.float32).contiguous()), ctx.wts,
-                      tr.output(da), tr.output(db) if need_b else rt.dummy)
-        return da if need_a else None, db, None
+        return *_backward(ctx, g, None), None
+
+
+class _Photometric(torch.autograd.Function):
+    """float32 contiguous CPU images a, b [B,C,H,W] -> (mean SSIM [B], sum |a - b| [B],
+    sum (clamp(a, 0, 1) - b)^2 [B], the last not differentiable)."""
+
+    @staticmethod
+    def forward(ctx, a, b, window: int):
+        grad = a.requires_grad or b.requires_grad
+        out, ctx.coef, ctx.wts = _forward(a, b, window, grad, stats=True)
+        ctx.window = window
+        ctx.save_for_backward(a, b)
+        s, l1, se = out.unbind(0)
+        ctx.mark_non_differentiable(se)
+        return s, l1, se
+
+    @staticmethod
+    def backward(ctx, g, gl, _gse):
+        if not (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]) or (
+                g is None and gl is None):
+            return None, None, None
+        return *_backward(ctx, g, gl), None
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW) -> torch.Tensor:
@@ -107,3 +147,13 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW) -> torch.T
     differentiable in ``a`` and ``b``. ``window``: the odd Gaussian window size."""
     validate_ssim_inputs(a, b, window, float32_cpu=True)
     return _SSIM.apply(a.contiguous(), b.contiguous(), int(window))
+
+
+def photometric(pred: torch.Tensor, gt: torch.Tensor, window: int = SSIM_WINDOW):
+    """Training's photometric terms in one pass over the images (float32 CPU ``[B, C, H,
+    W]``): ``(ssim, l1_sum, sq_err_sum)``, each ``[B]``: the mean SSIM (as :func:`ssim`),
+    the sum of ``|pred - gt|`` (both differentiable in ``pred`` and ``gt``; L1's gradient
+    is torch's ``sign``) and the sum of ``(pred.clamp(0, 1) - gt) ** 2`` (for PSNR; no
+    gradient). Sums per row in order, then over the rows in order: deterministic."""
+    validate_ssim_inputs(pred, gt, window, float32_cpu=True)
+    return _Photometric.apply(pred.contiguous(), gt.contiguous(), int(window))

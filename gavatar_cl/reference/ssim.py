@@ -30,3 +30,14 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = SSIM_WINDOW) -> torch.T
     m = ((2 * mu_a * mu_b + SSIM_C1) * (2 * s_ab + SSIM_C2)) / (
         (mu_a * mu_a + mu_b * mu_b + SSIM_C1) * (s_aa + s_bb + SSIM_C2))
     return m.flatten(1).mean(1)
+
+
+def photometric(pred: torch.Tensor, gt: torch.Tensor, window: int = SSIM_WINDOW):
+    """Training's photometric terms, the twin of ``gavatar_cl.ops.ssim.photometric``:
+    ``(ssim, l1_sum, sq_err_sum)``, each ``[B]``: the mean SSIM, the sum of ``|pred - gt|``
+    (both differentiable) and the sum of ``(pred.clamp(0, 1) - gt) ** 2`` (no gradient)."""
+    s = ssim(pred, gt, window)
+    l1 = (pred - gt).abs().flatten(1).sum(1)
+    with torch.no_grad():
+        se = ((pred.clamp(0, 1) - gt) ** 2).flatten(1).sum(1)
+    return s, l1, se

@@ -13,7 +13,7 @@ import torch
 from tqdm import tqdm
 
 from gavatar_cl.data import io
-from gavatar_cl.eval.metrics import psnr
+from gavatar_cl.eval.metrics import psnr, psnr_from_mse
 from gavatar_cl.runs import (
     Log,
     RunError,
@@ -24,7 +24,9 @@ from gavatar_cl.runs import (
 from gavatar_cl.train.distributed import Dist, DistError, current
 
 #: One iteration: (frame indices, iteration, epoch) -> (prediction [B,3,H,W], truth,
-#: {term: (weight, value)}, {phase: seconds}).
+#: {term: (weight, value)}, {phase: seconds}[, extras]); extras (optional): {"mse": the
+#: per-image mean squared error of the prediction clamped to [0, 1]} where the loss pass
+#: gave it already (the PSNR then costs no pass of its own).
 StepFn = Callable[[torch.Tensor, int, int], tuple]
 
 
@@ -132,10 +134,12 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
             idx, share = dist.shard(batch)
             model.train()
             t0 = time.perf_counter()
-            pred, gt, terms, timings = step(idx, it, epoch)
+            pred, gt, terms, timings, *extras = step(idx, it, epoch)
             loss = sum(w * v for w, v in terms.values() if w)
+            mse = extras[0].get("mse") if extras else None
             with torch.no_grad():
-                p = float(psnr(pred.detach().clamp(0, 1), gt).mean())
+                p = float((psnr(pred.detach().clamp(0, 1), gt) if mse is None
+                           else psnr_from_mse(mse)).mean())
             # the global batch's mean over the ranks (one process: the values themselves)
             metrics = dist.reduce_metrics(
                 {"loss": loss.item(), **{k: float(v.detach()) for k, (_, v) in terms.items()},

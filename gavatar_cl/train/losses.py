@@ -9,13 +9,18 @@ from gavatar_cl.backend import stages
 
 
 def image_terms(cfg, pred: torch.Tensor, gt: torch.Tensor, lpips_net, lpips_on: bool,
-                backend: str | None = None) -> dict:
+                backend: str | None = None, metrics: dict | None = None) -> dict:
     """The photometric terms {name: (weight, value)}: L1 and D-SSIM (weights ``cfg.w_l1``,
-    ``cfg.w_dssim``), and LPIPS (``cfg.w_lpips``) when ``lpips_net`` is given and on. The
-    D-SSIM term on ``backend``'s SSIM stage (the fused kernel on "opencl", the torch twin
-    on "torch")."""
-    terms = {"l1": (cfg.w_l1, (pred - gt).abs().mean()),
-             "dssim": (cfg.w_dssim, 1 - stages(backend).ssim(pred, gt).mean())}
+    ``cfg.w_dssim``), and LPIPS (``cfg.w_lpips``) when ``lpips_net`` is given and on. L1
+    and D-SSIM from one pass of ``backend``'s photometric stage (the fused kernels on
+    "opencl", the torch twin on "torch"); ``metrics``, when given, receives "mse": the
+    per-image mean squared error of ``pred.clamp(0, 1)`` from the same pass (for PSNR)."""
+    s, l1_sum, se = stages(backend).photometric(pred, gt)
+    if metrics is not None:
+        metrics["mse"] = se / pred[0].numel()
+    # the sum / numel: torch's mean's gradient (g / numel), as before the fused pass
+    terms = {"l1": (cfg.w_l1, l1_sum.sum() / pred.numel()),
+             "dssim": (cfg.w_dssim, 1 - s.mean())}
     if lpips_net is not None:
         terms["lpips"] = (cfg.w_lpips if lpips_on else 0.0,
                           lpips_net(pred.clamp(0, 1), gt).mean() if lpips_on

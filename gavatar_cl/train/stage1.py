@@ -255,15 +255,16 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         gt = images[idx]
         pred = ren.images
         d = ren.decoded
+        extras: dict = {}
         terms = image_terms(train_cfg, pred, gt, lpips_net, epoch >= lpips_from,
-                            train_cfg.backend)
+                            train_cfg.backend, metrics=extras)
         terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (train_cfg.w_scale, d.scales.mean())
         terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
         if prior:
             terms["pose_prior"] = (prior, prior_term(pose, trans, est_pose[idx],
                                                      est_trans[idx]))
-        return pred, gt, terms, ren.timings
+        return pred, gt, terms, ren.timings, extras
 
     summary = fit(stage=1, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,

@@ -184,12 +184,14 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
         gt = images[idx]
         pred = ren.images
         d = ren.decoded
-        terms = image_terms(cfg2, pred, gt, lpips_net, True, train_cfg.backend)
+        extras: dict = {}
+        terms = image_terms(cfg2, pred, gt, lpips_net, True, train_cfg.backend,
+                            metrics=extras)
         terms["offset"] = (w_off, (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (cfg2.w_scale, d.scales.mean())
         terms["feature"] = (cfg2.w_feature, ((model.features + d.pose_features) ** 2).mean())
         terms["pose_feature"] = (cfg2.w_pose_feature, (d.pose_features ** 2).mean())
-        return pred, gt, terms, ren.timings
+        return pred, gt, terms, ren.timings, extras
 
     return fit(stage=2, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=cfg2.seed, ckpt_every=cfg2.ckpt_every,
