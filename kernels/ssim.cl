@@ -24,7 +24,8 @@
  * ssim_rowsum      global (H, P), any local size: rows[P,H] = sum over x of m, in order;
  *   with STATS (training's photometric loss: one pass over a and b for all its terms) also
  *   rows[P*H + ...] = sum of |a - b| and rows[2*P*H + ...] = sum of (clamp(a, 0, 1) - b)^2
- *   over the row, in order. in: m[P,H,W], a, b (read only with STATS).
+ *   over the row: 8 lanes (every 8th pixel each, in order), the lanes pairwise, then the
+ *   last W % 8 pixels in order. in: m[P,H,W], a, b (read only with STATS).
  * ssim_mean        global (B), any local size: out[B] = sum of the C*H row sums * inv_count;
  *   with STATS also out[B + b] and out[2B + b]: the image's sums of the other two (no
  *   scaling), over its rows in order.
@@ -213,6 +214,17 @@ __kernel void ssim_vpass(const int W, const int H, __global const float *h,
     }
 }
 
+/* the photometric sums run in 8 lanes whatever VEC (the same bits in both layouts) */
+#if CLANG_BUILTINS
+typedef float float8_u __attribute__((ext_vector_type(8), aligned(4)));
+#define LOAD8(p) (*(__global const float8_u *)(p))
+#else
+#define LOAD8(p) vload8(0, p)
+#endif
+#define SUM8(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
+/* |x| from its bits (PoCL's fabs is out of line too) */
+#define ABS8(v) as_float8(as_int8(v) & 0x7fffffff)
+#define ABS1(v) as_float(as_int(v) & 0x7fffffff)
 __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
                           __global const float *a, __global const float *b,
                           __global float *rows)
@@ -227,15 +239,24 @@ __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
 #if STATS
     const size_t nr = (size_t)get_global_size(1) * H;
     __global const float *ra = a + r * W, *rb = b + r * W;
-    float l1 = 0.f, se = 0.f;
-    for (int x = 0; x < W; ++x) {
-        const float d = ra[x] - rb[x];
-        const float c = (ra[x] < 0.f ? 0.f : (ra[x] > 1.f ? 1.f : ra[x])) - rb[x];
-        l1 += fabs(d);
+    float8 l1 = 0.f, se = 0.f;
+    int x = 0;
+    for (; x + 8 <= W; x += 8) {
+        const float8 va = LOAD8(ra + x), vb = LOAD8(rb + x);
+        const float8 d = va - vb;
+        const float8 c = (va < 0.f ? 0.f : (va > 1.f ? 1.f : va)) - vb;
+        l1 += ABS8(d);
         se += c * c;
     }
-    rows[nr + r] = l1;
-    rows[2 * nr + r] = se;
+    float t = 0.f, u = 0.f;
+    for (; x < W; ++x) {
+        const float d = ra[x] - rb[x];
+        const float c = (ra[x] < 0.f ? 0.f : (ra[x] > 1.f ? 1.f : ra[x])) - rb[x];
+        t += ABS1(d);
+        u += c * c;
+    }
+    rows[nr + r] = SUM8(l1) + t;
+    rows[2 * nr + r] = SUM8(se) + u;
 #endif
 }
 
