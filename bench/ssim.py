@@ -4,10 +4,13 @@
     python bench/ssim.py --quick         # tiny run (smoke test)
     python bench/ssim.py --size 512 --batch 2 --repeat 41 --json /tmp/ssim.json
 
-Both compute ``1 - ssim(pred, gt).mean()`` and its gradient to ``pred`` (what training's
-loss phase does for this term) on the same images, interleaved over ``--repeat`` rounds
-after a warm-up (which also builds the kernels); medians. Forward alone and forward +
-backward. The OpenCL result is checked against the torch one (value, gradient).
+Both compute ``1 - ssim(pred, gt).mean()`` and its gradient to ``pred`` on the same
+images, interleaved over ``--repeat`` rounds after a warm-up (which also builds the
+kernels); medians. Forward alone and forward + backward. The "photometric" rows time what
+training's loss phase does with the images: the backend's photometric stage (OpenCL: one
+pass for the SSIM, the L1 sum and the squared error; torch: its twin), the loss
+``0.8 L1 + 0.2 D-SSIM`` and the PSNR read, and with "_forward_backward" the loss's gradient.
+The OpenCL results are checked against the torch ones (value, gradient).
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from common import (
 from tables import SSIM
 
 from gavatar_cl.backend import stages
+from gavatar_cl.eval.metrics import psnr_from_mse
 
 BACKENDS = ("opencl", "torch")
 
@@ -46,6 +50,18 @@ def _call(backend: str, pred, gt, backward: bool):
     return loss.detach(), x.grad
 
 
+def _photometric(backend: str, pred, gt, backward: bool):
+    """Training's loss phase on the images (train/losses.py, train/loop.py's PSNR)."""
+    x = pred.clone().requires_grad_(backward)
+    s, l1, se = stages(backend).photometric(x, gt)
+    loss = 0.8 * (l1.sum() / x.numel()) + 0.2 * (1 - s.mean())
+    float(psnr_from_mse(se / x[0].numel()).mean())
+    float(loss.detach())
+    if backward:
+        loss.backward()
+    return loss.detach(), x.grad
+
+
 def main(argv=None) -> int:
     p = BenchParser(__doc__, "ssim", "tiny images, few repeats")
     p.add_argument("--size", type=int, default=256)
@@ -58,8 +74,10 @@ def main(argv=None) -> int:
     print_environment(env)
     pred, gt = _images(args.batch, args.size)
     results = {}
-    for mode, backward in (("forward", False), ("forward_backward", True)):
-        fns = {be: (lambda be=be, b=backward: _call(be, pred, gt, b)) for be in BACKENDS}
+    for mode, backward, fn in (("forward", False, _call), ("forward_backward", True, _call),
+                               ("photometric", False, _photometric),
+                               ("photometric_forward_backward", True, _photometric)):
+        fns = {be: (lambda be=be, b=backward, f=fn: f(be, pred, gt, b)) for be in BACKENDS}
         times, out = time_calls(fns, args.repeat)
         ms = medians_ms(times)
         results[mode] = {be: {"ms": ms[be]} for be in BACKENDS}
@@ -74,8 +92,11 @@ def main(argv=None) -> int:
     print(f"D-SSIM forward+backward at batch {args.batch}, 3x{args.size}x{args.size}: OpenCL "
           f"{fb['opencl']['ms']:.2f} ms, torch {fb['torch']['ms']:.2f} ms: OpenCL takes "
           f"{1 / fb['torch_over_opencl']:.2f}x torch's time")
+    ph = results["photometric_forward_backward"]
+    print(f"training's photometric loss (L1 + D-SSIM + PSNR) forward+backward: OpenCL "
+          f"{ph['opencl']['ms']:.2f} ms, torch {ph['torch']['ms']:.2f} ms")
     ok = (max(r["max_abs_diff_loss"] for r in results.values()) <= 1e-5
-          and fb["max_abs_diff_grad_rel"] <= 1e-5)
+          and fb["max_abs_diff_grad_rel"] <= 1e-5 and ph["max_abs_diff_grad_rel"] <= 1e-5)
     data = {"benchmark": "ssim", "command": command("ssim.py", argv), "environment": env,
             "batch": args.batch, "size": args.size, "repeat": args.repeat,
             "results": results, "matches_torch": ok}

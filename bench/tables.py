@@ -165,7 +165,8 @@ SSIM = Table(
      Col("torch / OpenCL", "torch_over_opencl", "{:.2f}x", "ratio"),
      Col("loss diff", "max_abs_diff_loss", "{:.1e}", only="text")],
     rows=lambda d: [{"mode": m, **r} for m, r in d["results"].items()],
-    note="(D-SSIM loss of one batch, medians, interleaved; loss diff: |OpenCL - torch|)")
+    note="(D-SSIM loss of one batch; photometric: training's L1 + D-SSIM loss and PSNR; "
+    "medians, interleaved; loss diff: |OpenCL - torch|)")
 
 SKIN = Table(
     [Col("backend", "backend", left=True),

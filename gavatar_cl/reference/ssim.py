@@ -36,8 +36,10 @@ def photometric(pred: torch.Tensor, gt: torch.Tensor, window: int = SSIM_WINDOW)
     """Training's photometric terms, the twin of ``gavatar_cl.ops.ssim.photometric``:
     ``(ssim, l1_sum, sq_err_sum)``, each ``[B]``: the mean SSIM, the sum of ``|pred - gt|``
     (both differentiable) and the sum of ``(pred.clamp(0, 1) - gt) ** 2`` (no gradient)."""
-    s = ssim(pred, gt, window)
+    # L1 first, as training built its graph before: autograd then sums pred's gradient
+    # terms in the same order (the same bits)
     l1 = (pred - gt).abs().flatten(1).sum(1)
+    s = ssim(pred, gt, window)
     with torch.no_grad():
         se = ((pred.clamp(0, 1) - gt) ** 2).flatten(1).sum(1)
     return s, l1, se

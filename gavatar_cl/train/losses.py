@@ -28,6 +28,23 @@ def image_terms(cfg, pred: torch.Tensor, gt: torch.Tensor, lpips_net, lpips_on: 
     return terms
 
 
+def mean_square(x: torch.Tensor) -> torch.Tensor:
+    """``(x ** 2).mean()`` as one dot product: one pass and no temporary of ``x``'s size.
+    Its gradient has the same bits (``2 g x`` either way: ``g x + g x`` and ``g (2 x)`` are
+    both exact doublings of ``g x``); the value differs from the elementwise form's only in
+    the order of its float32 sum."""
+    v = x.reshape(-1)
+    return torch.dot(v, v) / v.numel()
+
+
+def frames(images: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``images[idx]``, a view (no copy) for a single frame."""
+    if idx.numel() == 1:
+        i = int(idx.reshape(()))
+        return images.narrow(0, i, 1)
+    return images.index_select(0, idx.reshape(-1))
+
+
 def weighted(terms: dict) -> torch.Tensor:
     """The loss: the sum of the terms with a non-zero weight."""
     return sum(w * v for w, v in terms.values() if w)

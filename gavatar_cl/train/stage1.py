@@ -32,7 +32,7 @@ from gavatar_cl.runs import (
 )
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
-from gavatar_cl.train.losses import image_terms
+from gavatar_cl.train.losses import frames, image_terms, mean_square
 from gavatar_cl.train.motion import motion_optim, prior_term
 
 
@@ -252,7 +252,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         ren = model.render(None, K, e_idx, size, size, pose=pose, trans=trans,
                            expression=model.frame_expression(idx),
                            backend=train_cfg.backend, warmup=it < warm, bg=bg)
-        gt = images[idx]
+        gt = frames(images, idx)
         pred = ren.images
         d = ren.decoded
         extras: dict = {}
@@ -260,7 +260,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                             train_cfg.backend, metrics=extras)
         terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (train_cfg.w_scale, d.scales.mean())
-        terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
+        terms["feature"] = (train_cfg.w_feature, mean_square(model.features))
         if prior:
             terms["pose_prior"] = (prior, prior_term(pose, trans, est_pose[idx],
                                                      est_trans[idx]))

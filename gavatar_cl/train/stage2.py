@@ -34,7 +34,7 @@ from gavatar_cl.runs import (
 )
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, fit, milestones
-from gavatar_cl.train.losses import image_terms
+from gavatar_cl.train.losses import frames, image_terms, mean_square
 from gavatar_cl.train.stage1 import TrainConfig, load_lpips, offset_weight
 
 EXPORT_SPLITS = ("train", "test")
@@ -181,7 +181,7 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
                            trans=exp["trans"][idx], pose_maps=exp["pose_maps"][idx],
                            backend=train_cfg.backend, bg=bg,
                            expression=model.frame_expression(idx))
-        gt = images[idx]
+        gt = frames(images, idx)
         pred = ren.images
         d = ren.decoded
         extras: dict = {}
@@ -189,8 +189,8 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
                             metrics=extras)
         terms["offset"] = (w_off, (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (cfg2.w_scale, d.scales.mean())
-        terms["feature"] = (cfg2.w_feature, ((model.features + d.pose_features) ** 2).mean())
-        terms["pose_feature"] = (cfg2.w_pose_feature, (d.pose_features ** 2).mean())
+        terms["feature"] = (cfg2.w_feature, mean_square(model.features + d.pose_features))
+        terms["pose_feature"] = (cfg2.w_pose_feature, mean_square(d.pose_features))
         return pred, gt, terms, ren.timings, extras
 
     return fit(stage=2, model=model, n_frames=n, epochs=e,
