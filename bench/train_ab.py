@@ -7,13 +7,14 @@
 
 Each variant is ``NAME=CHECKOUT[,KEY=VALUE...]``: the checkout's ``gavatar_cl`` is imported
 (``PYTHONPATH``) in a fresh process; an upper-case KEY is an environment variable of that
-process; ``ssim=torch`` puts training's D-SSIM term on the torch SSIM (the loss phase as it
-was before the fused kernel). Every process trains the same fresh run of the DEMO model
-(bench/train_time.py's generated 256 px subject): one epoch of stage 1, then stage 2 for
-``--iters`` iterations. Rounds alternate the variants, so the machine's slow spells hit
-all alike; per phase, the median over every round's iterations after ``--warmup``, from
-the training loop's own record (``history_stage{1,2}.json``), and each variant's ratio to
-the first. The load average is printed and stored with each round.
+process; ``ssim=torch`` puts training's photometric terms (D-SSIM, L1, the PSNR's error) on
+the torch backend (the loss phase as it was before the fused kernels). Every process trains
+the same fresh run of the DEMO model (bench/train_time.py's generated 256 px subject): one
+epoch of stage 1, then stage 2 for ``--iters`` iterations. Rounds alternate the variants,
+so the machine's slow spells hit all alike; per phase, the median over every round's
+iterations after ``--warmup``, from the training loop's own record
+(``history_stage{1,2}.json``), and each variant's ratio to the first. The load average is
+printed and stored with each round.
 """
 
 from __future__ import annotations
@@ -42,8 +43,9 @@ from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.train import stage1
 from gavatar_cl.train.stage2 import Stage2Config, train_stage2
 if spec["ssim"] == "torch":
-    _torch = stage1.stages("torch")
-    stage1.stages = lambda backend=None: _torch  # image_terms uses it for the SSIM only
+    from gavatar_cl.train import losses
+    _torch = losses.stages("torch")
+    losses.stages = lambda backend=None: _torch  # image_terms uses it for the loss only
 import torch
 out = spec["out"]
 stage1.train_stage1(spec["data"], out, stage1.TrainConfig(epochs=1, image_size=spec["size"],

@@ -38,7 +38,7 @@ def mean_square(x: torch.Tensor) -> torch.Tensor:
 
 
 def frames(images: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``images[idx]``, a view (no copy) for a single frame."""
+    """``images[idx]`` (any per-frame tensor), a view (no copy) for a single frame."""
     if idx.numel() == 1:
         i = int(idx.reshape(()))
         return images.narrow(0, i, 1)

@@ -177,8 +177,9 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
 
     def step(idx, it, epoch):
         e_idx = ext if ext.ndim == 2 else ext[idx]
-        ren = model.render(None, K, e_idx, size, size, pose=exp["pose"][idx],
-                           trans=exp["trans"][idx], pose_maps=exp["pose_maps"][idx],
+        ren = model.render(None, K, e_idx, size, size, pose=frames(exp["pose"], idx),
+                           trans=frames(exp["trans"], idx),
+                           pose_maps=frames(exp["pose_maps"], idx),
                            backend=train_cfg.backend, bg=bg,
                            expression=model.frame_expression(idx))
         gt = frames(images, idx)
