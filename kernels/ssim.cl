@@ -34,12 +34,13 @@
  * ssim_vpass_grad  global (XV / RUN, H, P): da = g[b] (V mu_a + 2 a V E + b V Eab), with GRAD_B
  *   also db = g[b] (V mu_b + 2 b V E + a V Eab), V the vertical pass of hc; with L1 the sum
  *   of |a - b|'s gradient is added after: da += gl[b] sign(a - b), db -= gl[b] sign(a - b)
- *   (torch's terms, summed as autograd sums them: the same bits).
+ *   (the two terms autograd adds for torch's L1 mean beside this SSIM: the same bits).
  *   in : hc[4,P,H,W], a, b, g[B] (dL/d out), gl[B] (dL/d the |a - b| sum, read with L1),
  *        w, C (planes per image); out: da, db.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
- * GRAD_B, STATS, L1, VEC, RUN. What limits it: each pass writes 4..5 maps that the next
+ * GRAD_B, STATS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
+ * accesses instead of out-of-line builtins, the same bits). What limits it: each pass writes 4..5 maps that the next
  * reads (~16 MB of traffic a 3x256x256 forward) and the taps' fmas (55 a pixel a pass).
  */
 

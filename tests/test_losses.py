@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from gavatar_cl.backend import stages
-from gavatar_cl.train.losses import frames, image_terms, mean_square, weighted
+from gavatar_cl.train.losses import frames, image_terms, mean_square, one_thread, weighted
 
 CFG = types.SimpleNamespace(w_l1=0.8, w_dssim=0.2, w_lpips=0.2)
 
@@ -56,3 +56,12 @@ def test_image_terms_as_before(backend):
     assert abs(new.item() - old.item()) <= 1e-6 * old.item()
     mse = ((pred.clamp(0, 1) - gt) ** 2).flatten(1).mean(1)
     assert torch.allclose(metrics["mse"], mse, rtol=1e-5, atol=0)
+
+
+def test_one_thread_restores_the_thread_count():
+    n = torch.get_num_threads()
+    with pytest.raises(RuntimeError):
+        with one_thread():
+            assert torch.get_num_threads() == 1
+            raise RuntimeError
+    assert torch.get_num_threads() == n

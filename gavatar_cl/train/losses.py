@@ -3,6 +3,8 @@ training stages and the refinement of test poses (:mod:`gavatar_cl.train.motion`
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from gavatar_cl.backend import stages
@@ -34,7 +36,25 @@ def mean_square(x: torch.Tensor) -> torch.Tensor:
     both exact doublings of ``g x``); the value differs from the elementwise form's only in
     the order of its float32 sum."""
     v = x.reshape(-1)
-    return torch.dot(v, v) / v.numel()
+    with one_thread():
+        return torch.dot(v, v) / v.numel()
+
+
+@contextlib.contextmanager
+def one_thread():
+    """torch's CPU ops on one thread inside: for the loss's small reductions (0.5M floats)
+    a parallel region saves next to nothing, and on oversubscribed cores it waits for a
+    descheduled thread (a 0.5M-float dot measured 16 ms median on 2 threads at load 6,
+    0.04 ms on one). The thread count is restored on exit."""
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def frames(images: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
