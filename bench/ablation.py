@@ -42,7 +42,7 @@ from common import BenchParser, command, environment, print_environment, write_j
 from tables import ABLATION
 
 from gavatar_cl.app.cli import main as gavatar
-from gavatar_cl.app.demo import DEMO, QUICK
+from gavatar_cl.app.demo import DEMO, MODEL_KEYS, QUICK
 from gavatar_cl.app.evaluate import evaluate_run
 from gavatar_cl.app.train import train_stages
 from gavatar_cl.avatar.model import AvatarConfig
@@ -56,8 +56,6 @@ from gavatar_cl.train.stage2 import Stage2Config
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the file-only backend)
 
-MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip",
-              "encoder_width")
 #: The paper's claim for each component (GaussianAvatar, Hu et al., CVPR 2024), in its
 #: own terms; our reference notes carry no ablation figures, so none is quoted.
 CLAIMS = {
@@ -160,7 +158,8 @@ def _same_options(run: Path, tc: TrainConfig, mc: AvatarConfig) -> bool:
             "pose_file": tc.pose_file, **{k: getattr(tc, k) for k in REFINE_KEYS}}
     # an option the run's version did not have stands at its default
     have = {k: cfg["train"].get(k, getattr(TrainConfig, k)) for k in want}
-    model_ok = all(cfg["model"].get(k) == getattr(mc, k) for k in MODEL_KEYS) and \
+    model_ok = all(cfg["model"].get(k, getattr(AvatarConfig(), k)) == getattr(mc, k)
+                   for k in MODEL_KEYS) and \
         cfg["model"].get("motion_knots", 0) == mc.motion_knots
     mr_ok = mc.motion_refinement is None or cfg["model"].get("motion_refinement") == \
         mc.motion_refinement

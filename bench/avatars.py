@@ -16,7 +16,7 @@ from types import SimpleNamespace
 import common
 
 from gavatar_cl.animate.camera import subject_camera
-from gavatar_cl.app.demo import DEMO, QUICK
+from gavatar_cl.app.demo import DEMO, MODEL_KEYS, QUICK
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.data.dataset import background_colour
 from gavatar_cl.data.motions import load_motion
@@ -31,9 +31,7 @@ CACHE = common.RESULTS / "cache"  # gitignored
 def demo_model_config(quick: bool = False):
     """The DEMO model options of gavatar_cl/app/demo.py (QUICK's toy with ``quick``)."""
     s = QUICK if quick else DEMO
-    return AvatarConfig(**{k: s[k] for k in ("query_res", "feat_channels", "feat_res",
-                                             "mlp_width", "mlp_depth", "mlp_skip",
-                                             "encoder_width")})
+    return AvatarConfig(**{k: s[k] for k in MODEL_KEYS})
 
 
 def cached_subject(cfg, cache: Path = CACHE, prefix: str = "subject") -> Path:

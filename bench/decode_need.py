@@ -26,7 +26,7 @@ import torch
 from avatars import small_subject
 from common import BenchParser, command, environment, print_environment, write_json
 
-from gavatar_cl.app.demo import DEMO, QUICK
+from gavatar_cl.app.demo import DEMO, MODEL_KEYS, QUICK
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.camera import settings_from_K
 from gavatar_cl.data import load_subject
@@ -94,9 +94,7 @@ def main(argv=None) -> int:
         size, n_train = (64, 4) if args.quick else (256, 20)
         subject = load_subject(small_subject(size, n_train, 2), splits=["train"])
         torch.manual_seed(0)
-        model = build_model(subject, AvatarConfig(**{k: sched[k] for k in (
-            "query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip",
-            "encoder_width")}))
+        model = build_model(subject, AvatarConfig(**{k: sched[k] for k in MODEL_KEYS}))
         tr = subject["train"]
         source = "a fresh DEMO model" if not args.quick else "a fresh QUICK model"
     images, K, ext, _, _ = split_tensors(tr, size, model.body.num_joints)

@@ -8,12 +8,14 @@
 Each variant is ``NAME=CHECKOUT[,KEY=VALUE...]``: the checkout's ``gavatar_cl`` is imported
 (``PYTHONPATH``) in a fresh process; an upper-case KEY is an environment variable of that
 process; ``ssim=torch`` puts training's D-SSIM term on the torch SSIM (the loss phase as it
-was before the fused kernel). Every process trains the same fresh run of the DEMO model
-(bench/train_time.py's generated 256 px subject): one epoch of stage 1, then stage 2 for
-``--iters`` iterations. Rounds alternate the variants, so the machine's slow spells hit
-all alike; per phase, the median over every round's iterations after ``--warmup``, from
-the training loop's own record (``history_stage{1,2}.json``), and each variant's ratio to
-the first. The load average is printed and stored with each round.
+was before the fused kernel); ``model.OPTION=VALUE`` sets a model option (an AvatarConfig
+field, e.g. ``model.conv_kernel=3``). Every process trains a fresh run of its checkout's
+own DEMO model (gavatar_cl/app/demo.py, so each side is the demo it ships; the options used
+are stored per variant) on bench/train_time.py's generated 256 px subject: one epoch of
+stage 1, then stage 2 for ``--iters`` iterations. Rounds alternate the variants, so the
+machine's slow spells hit all alike; per phase, the median over every round's iterations
+after ``--warmup``, from the training loop's own record (``history_stage{1,2}.json``), and
+each variant's ratio to the first. The load average is printed and stored with each round.
 """
 
 from __future__ import annotations
@@ -29,8 +31,6 @@ import common
 from avatars import small_subject
 from common import BenchParser, command, environment, median, print_environment, write_json
 
-from gavatar_cl.app.demo import DEMO, QUICK
-
 PHASES = ("network", "skinning", "rasterize", "loss", "backward", "optimizer", "total")
 
 #: What each process runs (only the API both sides of a comparison have).
@@ -38,6 +38,8 @@ WORKER = r"""
 import json, sys
 spec = json.loads(sys.argv[1])
 import gavatar_cl  # first: the checkout's own import-time settings apply
+import dataclasses
+from gavatar_cl.app import demo
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.train import stage1
 from gavatar_cl.train.stage2 import Stage2Config, train_stage2
@@ -46,12 +48,19 @@ if spec["ssim"] == "torch":
     stage1.stages = lambda backend=None: _torch  # image_terms uses it for the SSIM only
 import torch
 out = spec["out"]
+fields = {f.name for f in dataclasses.fields(AvatarConfig)}
+sched = demo.QUICK if spec["quick"] else demo.DEMO
+model = {k: v for k, v in sched.items() if k in fields}
+bad = set(spec["model"]) - fields
+if bad:
+    raise SystemExit(f"model options {sorted(bad)}: not AvatarConfig fields of this checkout")
+model.update(spec["model"])
 stage1.train_stage1(spec["data"], out, stage1.TrainConfig(epochs=1, image_size=spec["size"],
-                    ckpt_every=0), AvatarConfig(**spec["model"]), progress=False)
+                    ckpt_every=0), AvatarConfig(**model), progress=False)
 train_stage2(out, Stage2Config(epochs=1, ckpt_every=0), progress=False,
              stop_after=spec["iters2"])
 hist = {s: json.load(open(f"{out}/history_stage{s}.json"))["iterations"] for s in (1, 2)}
-print(json.dumps({"threads": torch.get_num_threads(),
+print(json.dumps({"threads": torch.get_num_threads(), "model": model,
                   "omp_wait_policy": __import__("os").environ.get("OMP_WAIT_POLICY"),
                   "history": {s: [h["time"] for h in v] for s, v in hist.items()}}))
 """
@@ -65,18 +74,23 @@ def parse_variant(text: str) -> dict:
     root = Path(path).resolve()
     if not (root / "gavatar_cl" / "__init__.py").is_file():
         raise SystemExit(f"--variant {text!r}: {root} holds no gavatar_cl package")
-    env, ssim = {}, "backend"
+    env, ssim, model = {}, "backend", {}
     for o in opts:
         k, sep, v = o.partition("=")
         if not sep:
             raise SystemExit(f"--variant {text!r}: option {o!r} is not KEY=VALUE")
         if k == "ssim":
             ssim = v
+        elif k.startswith("model."):
+            try:
+                model[k[6:]] = json.loads(v)
+            except json.JSONDecodeError:
+                raise SystemExit(f"--variant {text!r}: {k}={v!r} is not a JSON value") from None
         elif k.isupper():
             env[k] = v
         else:
             raise SystemExit(f"--variant {text!r}: unknown option {k!r}")
-    return {"name": name, "checkout": str(root), "env": env, "ssim": ssim}
+    return {"name": name, "checkout": str(root), "env": env, "ssim": ssim, "model": model}
 
 
 def run_once(v: dict, spec: dict) -> dict:
@@ -85,7 +99,7 @@ def run_once(v: dict, spec: dict) -> dict:
         env.pop("OMP_WAIT_POLICY", None)
     env.update(v["env"], PYTHONPATH=v["checkout"])
     with tempfile.TemporaryDirectory(prefix="train_ab_") as tmp:
-        s = {**spec, "out": str(Path(tmp) / "run"), "ssim": v["ssim"]}
+        s = {**spec, "out": str(Path(tmp) / "run"), "ssim": v["ssim"], "model": v["model"]}
         p = subprocess.run([sys.executable, "-c", WORKER, json.dumps(s)], env=env,
                            cwd=v["checkout"], capture_output=True, text=True, timeout=1800)
     if p.returncode != 0:
@@ -110,11 +124,8 @@ def main(argv=None) -> int:
     env = environment()
     print_environment(env)
     size, n_train, n_test = (64, 4, 2) if args.quick else (256, 20, 6)
-    sched = QUICK if args.quick else DEMO
-    model = {k: sched[k] for k in ("query_res", "feat_channels", "feat_res", "mlp_width",
-                                   "mlp_depth", "mlp_skip", "encoder_width")}
-    spec = {"data": str(small_subject(size, n_train, n_test)), "size": size, "model": model,
-            "iters2": args.warmup + args.iters}
+    spec = {"data": str(small_subject(size, n_train, n_test)), "size": size,
+            "quick": bool(args.quick), "iters2": args.warmup + args.iters}
     samples = {v["name"]: {1: [], 2: []} for v in variants}
     info, loads = {}, []
     for r in range(args.rounds):
@@ -124,7 +135,7 @@ def main(argv=None) -> int:
                   flush=True)
             res = run_once(v, spec)
             loads.append({"round": r + 1, "variant": v["name"], "loadavg": la})
-            info[v["name"]] = {"threads": res["threads"],
+            info[v["name"]] = {"threads": res["threads"], "model": res["model"],
                                "omp_wait_policy": res["omp_wait_policy"]}
             for s in (1, 2):
                 samples[v["name"]][s].extend(res["history"][str(s)][args.warmup:])
@@ -153,7 +164,7 @@ def main(argv=None) -> int:
           + ", ".join(f"{x['loadavg'][0]:.2f}" for x in loads))
     out = write_json(args.json, {
         "benchmark": "train_ab", "command": command("train_ab.py", argv),
-        "environment": env, "subject": spec["data"], "image_size": size, "model": model,
+        "environment": env, "subject": spec["data"], "image_size": size,
         "rounds": args.rounds, "warmup": args.warmup, "stage2_iterations": args.iters,
         "variants": rows, "loadavg": loads})
     print(f"wrote {out}")

@@ -32,16 +32,19 @@ from gavatar_cl.train.stage2 import Stage2Config
 #: minute on 2 cores): 256 px renders of the 512 px subject, UV 128 (10k Gaussians), a
 #: 32-channel feature tensor and a 6x128 MLP.
 DEMO = dict(image_size=256, query_res=128, feat_channels=32, feat_res=128, mlp_width=128,
-            mlp_depth=6, mlp_skip=4, encoder_width=16, epochs=24, stage2_epochs=8)
+            mlp_depth=6, mlp_skip=4, conv_kernel=5, encoder_width=16, epochs=24,
+            stage2_epochs=8)
 #: The same on a toy subject, for a check in a minute (``--quick``; not the paper's target).
 QUICK = dict(image_size=64, query_res=64, feat_channels=16, feat_res=32, mlp_width=32,
-             mlp_depth=3, mlp_skip=2, encoder_width=8, epochs=6, stage2_epochs=2)
+             mlp_depth=3, mlp_skip=2, conv_kernel=5, encoder_width=8, epochs=6,
+             stage2_epochs=2)
 QUICK_SUBJECT = dict(size=64, n_train=8, n_test=4, n_novel_pose=4, n_novel_view=4,
                      supersample=1)
 
 
-_MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip",
-               "encoder_width")
+#: The schedules' keys that are model options (:class:`AvatarConfig` fields).
+MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip",
+              "conv_kernel", "encoder_width")
 
 
 def _configs(sched: dict, backend: str, lpips: str | None):
@@ -49,7 +52,7 @@ def _configs(sched: dict, backend: str, lpips: str | None):
     (motion refinement decided by the data)."""
     return (TrainConfig(epochs=sched["epochs"], backend=backend,
                         image_size=sched["image_size"], lpips_weights=lpips),
-            AvatarConfig(**{k: sched[k] for k in _MODEL_KEYS}),
+            AvatarConfig(**{k: sched[k] for k in MODEL_KEYS}),
             Stage2Config(epochs=sched["stage2_epochs"], lpips_weights=lpips))
 
 
@@ -85,8 +88,9 @@ def run_demo(workdir: str | Path = "gavatar_demo", *, backend: str = "opencl",
     resume = (run / "config.json").is_file()
     if resume:
         old = read_config(run)
-        want = {k: sched[k] for k in _MODEL_KEYS}
-        have = {k: old["model"].get(k) for k in want}
+        want = {k: sched[k] for k in MODEL_KEYS}
+        # a run written before an option existed has that option's default
+        have = {k: old["model"].get(k, getattr(AvatarConfig(), k)) for k in want}
         if have != want or old["train"]["epochs"] != sched["epochs"]:
             raise SystemExit(f"gavatar demo: {run} holds another configuration ({have}); "
                              f"move it away or use another --workdir")

@@ -1,15 +1,16 @@
 """GaussianAvatar's model, body-model agnostic.
 
 One Gaussian per valid texel of the body's UV map at the query resolution. A learnable
-feature tensor in UV space, smoothed by three 5x5 convolutions, is sampled at each texel;
-with the texel's UV coordinate it goes through a pointwise MLP whose heads give a position
-offset, a scale and an RGB colour. By default, as in the paper, the scale is isotropic, the
-opacity fixed at 1 and the rotation the identity; ``anisotropic`` adds three scales and a
-rotation, ``learn_opacity`` an opacity head. The offset canonical points are skinned with
-the texel's interpolated LBS weights by ``G_posed @ inv(G_canonical)`` and rendered by our
-rasterizer. Per-frame pose and translation embeddings (motion refinement) start at the
-data's values. Stage 2 adds :class:`PoseEncoder` over the posed body's UV position map,
-whose output is added to the feature tensor.
+feature tensor in UV space, smoothed by three 5x5 convolutions (``conv_kernel``), is
+sampled at each texel; with the texel's UV coordinate it goes through a pointwise MLP whose
+heads give a position offset, a scale and an RGB colour. By default, as in the paper, the
+scale is isotropic, the opacity fixed at 1 and the rotation the identity; ``anisotropic``
+adds three scales and a rotation, ``learn_opacity`` an opacity head. The offset canonical
+points are skinned with the texel's interpolated LBS weights by ``G_posed @
+inv(G_canonical)`` and rendered by our rasterizer. Per-frame pose and translation
+embeddings (motion refinement) start at the data's values. Stage 2 adds
+:class:`PoseEncoder` over the posed body's UV position map, whose output is added to the
+feature tensor.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from gavatar_cl import backend as _backend
+from gavatar_cl.avatar.fused import conv_relu, point_mlp
 from gavatar_cl.avatar.pose_encoder import PoseEncoder
 from gavatar_cl.body import kinematics
 from gavatar_cl.body.model import BodyModel
@@ -42,6 +44,8 @@ class AvatarConfig:
     mlp_width: int = 128
     mlp_depth: int = 8
     mlp_skip: int = 5  #: layer that receives the input again (ignored when >= depth)
+    #: side of the three smoothing convolutions' kernels (the paper: 5; odd)
+    conv_kernel: int = 5
     offset_scale: float = 0.02  #: the paper's x0.02 on the offset head
     #: the scale head's sigmoid spans (scale_min_texels, scale_max_texels) texel spacings of
     #: the query map. The floor keeps the surface closed: below the render's pixel size a
@@ -112,12 +116,7 @@ class PointMLP(nn.Module):
         # as rows of one matrix: a linear layer's backward on [B, M, C] copies its
         # activations and gradients (bench/train_ab.py); on [B M, C] it does not
         x = x.reshape(-1, x.shape[-1])
-        h = x
-        for i, layer in enumerate(self.layers):
-            if i == self.skip:
-                h = torch.cat([h, x], -1)
-            h = layer(h).relu_()  # in place: the same values, one tensor fewer per layer
-        return self.head(h).view(*lead, -1)
+        return point_mlp(x, self.layers, self.head, self.skip).view(*lead, -1)
 
 
 def _bilinear_taps(uv: torch.Tensor, res: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -206,11 +205,14 @@ class AvatarModel(nn.Module):
         self.register_buffer("map_bary", m.bary.float())
         self.register_buffer("map_index", (m.texels[:, 0] * r + m.texels[:, 1]).long())
         c = config.feat_channels
+        k = config.conv_kernel
+        if k < 1 or k % 2 == 0:
+            raise ValueError(f"conv_kernel: must be a positive odd number, got {k}")
         self.features = nn.Parameter(torch.randn(1, c, r, r) * 0.01)
         self.convs = nn.Sequential(
-            nn.Conv2d(c, c, 5, padding=2), nn.ReLU(),
-            nn.Conv2d(c, c, 5, padding=2), nn.ReLU(),
-            nn.Conv2d(c, c, 5, padding=2))
+            nn.Conv2d(c, c, k, padding=k // 2), nn.ReLU(),
+            nn.Conv2d(c, c, k, padding=k // 2), nn.ReLU(),
+            nn.Conv2d(c, c, k, padding=k // 2))
         self.heads = {"offset": 3, "scale": 3 if config.anisotropic else 1, "color": 3}
         if config.anisotropic:
             self.heads["rotation"] = 4
@@ -329,7 +331,9 @@ class AvatarModel(nn.Module):
         if pose_maps is not None:
             pose_feat = self.pose_encoder(pose_maps.contiguous(memory_format=cl))
             feat = feat + pose_feat
-        feat = self.convs(feat)
+        for conv in self.convs[:-1:2]:  # (conv, ReLU) pairs, then the last conv
+            feat = conv_relu(feat, conv)
+        feat = self.convs[-1](feat)
         f = self.sample_features(feat)  # [B', M, C]
         uv = self.texel_uv[None].expand(f.shape[0], -1, -1)
         out = self.mlp(torch.cat([f, uv], -1))
