@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from gavatar_cl.app.demo import QUICK
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -255,13 +257,16 @@ def test_decode_need_quick(tmp_path):
 
 def test_train_ab_quick(tmp_path):
     """bench/train_ab.py: variants in their own processes, their settings applied (the
-    package's own OpenMP wait policy unless the variant sets one)."""
+    package's own OpenMP wait policy unless the variant sets one), each the checkout's own
+    QUICK model unless a model option is given."""
     d = _run("train_ab.py", tmp_path / "ab.json", "--variant", "this=.", "--variant",
-             "spin=.,OMP_WAIT_POLICY=ACTIVE")
-    this, spin = d["variants"]
+             "spin=.,OMP_WAIT_POLICY=ACTIVE", "--variant", "k3=.,model.conv_kernel=3")
+    this, spin, k3 = d["variants"]
     assert this["omp_wait_policy"] == os.environ.get("OMP_WAIT_POLICY", "PASSIVE")
     assert spin["omp_wait_policy"] == "ACTIVE"
-    for row in (this, spin):
+    assert this["model"]["conv_kernel"] == QUICK["conv_kernel"] != 3
+    assert k3["model"] == {**this["model"], "conv_kernel": 3}
+    for row in (this, spin, k3):
         for s in (1, 2):
             assert row[f"stage{s}_samples"] > 0 and row[f"stage{s}_ms"]["total"] > 0
     assert this["stage1_ratio"] == 1.0
