@@ -331,3 +331,43 @@ def test_feature_sampling_is_grid_sample(subject, query_res, feat_res):
             torch.testing.assert_close(got, want, rtol=0, atol=tol)
             # each feature pixel's gradient sums <= 4 * (texels per pixel) such terms
             torch.testing.assert_close(gg, gw, rtol=0, atol=tol * 16)
+
+
+@pytest.mark.parametrize("conv_kernel", [5, 3])
+def test_decode_fused_layers_keep_the_bits(subject, conv_kernel, monkeypatch):
+    """decode() on the fused oneDNN layers gives the plain nn layers' attributes and
+    gradients bit for bit, at the paper's 5x5 convolutions and at ``conv_kernel=3``."""
+    from gavatar_cl.avatar import fused
+    from gavatar_cl.data import load_subject
+    from gavatar_cl.runs import build_model
+
+    if not fused.fusable(torch.zeros(1)):
+        pytest.skip("this torch has no oneDNN: decode() takes the plain path only")
+    torch.manual_seed(0)
+    model = build_model(load_subject(subject, splits=["train"]),
+                        AvatarConfig(**{**MODEL, "conv_kernel": conv_kernel}))
+    assert model.convs[0].kernel_size == (conv_kernel, conv_kernel)
+    with torch.no_grad():  # away from the init, so that some ReLUs are off
+        model.features.normal_()
+
+    def run():
+        d = model.decode()
+        loss = (d.offsets * 3).sum() + d.scales.sum() + (d.colors ** 2).sum()
+        params = [model.features, *model.network_parameters()]
+        return d, torch.autograd.grad(loss, params)
+
+    got, g_got = run()
+    monkeypatch.setattr(fused, "_HAVE_ONEDNN", False)
+    want, g_want = run()
+    for a, b in zip((got.offsets, got.scales, got.colors, *g_got),
+                    (want.offsets, want.scales, want.colors, *g_want), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_conv_kernel_must_be_odd(subject):
+    from gavatar_cl.data import load_subject
+    from gavatar_cl.runs import build_model
+
+    with pytest.raises(ValueError, match="conv_kernel"):
+        build_model(load_subject(subject, splits=["train"]),
+                    AvatarConfig(**{**MODEL, "conv_kernel": 4}))
