@@ -48,6 +48,17 @@ class Optim:
     after_step: Callable[[], None] | None = None
 
 
+def adam(groups: list[dict]) -> torch.optim.Adam:
+    """Adam over parameter ``groups``, on torch's fused kernel where every parameter is a
+    dense float CPU tensor: one pass per tensor instead of about ten ops (the demo's
+    optimizer step several times faster, bench/train_ab.py), the same update up to float
+    rounding (a few ulp per step) and as deterministic."""
+    params = [p for g in groups for p in g["params"]]
+    fused = all(p.device.type == "cpu" and p.dtype in (torch.float32, torch.float64)
+                and p.layout == torch.strided for p in params)
+    return torch.optim.Adam(groups, fused=fused or None)
+
+
 def milestones(epochs: int) -> list[int]:
     """The paper's x0.1 steps at epochs 66 and 133 of 200, scaled to ``epochs``."""
     return sorted({max(1, round(epochs * 66 / 200)), max(1, round(epochs * 133 / 200))})

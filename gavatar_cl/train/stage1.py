@@ -31,7 +31,7 @@ from gavatar_cl.runs import (
     split_tensors,
 )
 from gavatar_cl.train import distributed
-from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
+from gavatar_cl.train.loop import Optim, TrainingError, adam, fit, milestones
 from gavatar_cl.train.losses import image_terms
 from gavatar_cl.train.motion import motion_optim, prior_term
 
@@ -194,7 +194,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
     dist.barrier("the run-folder barrier")  # rank 0 cleared the folder before any log line
     log = distributed.rank_log(dist, out / "train.log")
     e = train_cfg.epochs
-    opt = torch.optim.Adam([
+    opt = adam([
         {"params": model.network_parameters(), "lr": train_cfg.lr_network},
         {"params": [model.features], "lr": train_cfg.lr_features}])
     optims = [Optim("main", opt, torch.optim.lr_scheduler.MultiStepLR(

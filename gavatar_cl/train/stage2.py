@@ -33,7 +33,7 @@ from gavatar_cl.runs import (
     training_images,
 )
 from gavatar_cl.train import distributed
-from gavatar_cl.train.loop import Optim, fit, milestones
+from gavatar_cl.train.loop import Optim, adam, fit, milestones
 from gavatar_cl.train.losses import image_terms
 from gavatar_cl.train.stage1 import TrainConfig, load_lpips, offset_weight
 
@@ -160,7 +160,7 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
         p.requires_grad_(False)
     model.use_pose_encoder = True
     torch.manual_seed(cfg2.seed + 1)
-    opt = torch.optim.Adam([
+    opt = adam([
         {"params": model.network_parameters(), "lr": cfg2.lr_network},
         {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}])
     e = cfg2.epochs
