@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 _mkldnn_ops = getattr(torch.ops, "mkldnn", None)
 _HAVE_ONEDNN = bool(torch.backends.mkldnn.is_available()) and _mkldnn_ops is not None and \
@@ -55,6 +56,7 @@ class _PointMLP(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable  # the masks are applied in place: no graph of the backward
     def backward(ctx, grad: torch.Tensor):
         n = ctx.n_layers
         saved = ctx.saved_tensors
@@ -119,6 +121,7 @@ class _ConvReLU(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad):
         x, w, out = ctx.saved_tensors
         g = torch.ops.aten.threshold_backward(grad, out, 0)
