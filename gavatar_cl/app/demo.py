@@ -30,9 +30,11 @@ from gavatar_cl.train.stage2 import Stage2Config
 
 #: The demo's model and schedule, chosen by the measurements in the README (quality per
 #: minute on 2 cores): 256 px renders of the 512 px subject, UV 128 (10k Gaussians), a
-#: 32-channel feature tensor and a 6x128 MLP.
+#: 32-channel feature tensor smoothed by 3x3 convolutions (the paper: 5x5; 3x3 trains a
+#: stage-1 iteration faster at the same test PSNR, within 0.14 dB,
+#: bench/results/demo_net_check.json) and a 6x128 MLP.
 DEMO = dict(image_size=256, query_res=128, feat_channels=32, feat_res=128, mlp_width=128,
-            mlp_depth=6, mlp_skip=4, conv_kernel=5, encoder_width=16, epochs=24,
+            mlp_depth=6, mlp_skip=4, conv_kernel=3, encoder_width=16, epochs=24,
             stage2_epochs=8)
 #: The same on a toy subject, for a check in a minute (``--quick``; not the paper's target).
 QUICK = dict(image_size=64, query_res=64, feat_channels=16, feat_res=32, mlp_width=32,
