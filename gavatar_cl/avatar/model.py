@@ -442,4 +442,6 @@ class AvatarModel(nn.Module):
                 backend=backend)
             imgs.append(img)
         timings["rasterize"] = time.perf_counter() - t2
-        return Rendered(torch.stack(imgs), dec, timings)
+        # one frame (training's batch): a view, not stack's copy of the image and its grad
+        out = imgs[0].unsqueeze(0) if b == 1 else torch.stack(imgs)
+        return Rendered(out, dec, timings)
