@@ -122,14 +122,16 @@ def budget(args) -> dict:
 
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
-REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero")
+REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero",
+               "refine_lr_decay")
 
 
 def refine_options(args) -> dict:
     """The motion-refinement options of the command line (the rows that refine use them)."""
     return {"lr_pose": args.lr_pose, "w_pose_prior": args.pose_prior,
             "refine_start": args.refine_start, "refine_depth": not args.no_refine_depth,
-            "refine_mean_zero": args.refine_mean_zero, "motion_knots": args.motion_knots}
+            "refine_mean_zero": args.refine_mean_zero,
+            "refine_lr_decay": not args.no_refine_lr_decay, "motion_knots": args.motion_knots}
 
 
 def configs(row: str, sched: dict, args):
@@ -373,6 +375,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="hold the depth along the camera's axis")
     g.add_argument("--refine-mean-zero", action="store_true",
                    help="keep the corrections' mean over the frames zero")
+    g.add_argument("--no-refine-lr-decay", action="store_true",
+                   help="keep the poses' learning rate (default: x0.1 twice, the paper's)")
     g.add_argument("--motion-knots", type=int, default=AvatarConfig.motion_knots,
                    metavar="N", help="a temporally smooth correction, a knot every N frames")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
@@ -428,8 +432,10 @@ def main(argv: list[str] | None = None) -> int:
     d["notes"].append(f"Motion refinement moves a training frame's pose only when the frame "
                       f"is in the batch: {sched['epochs'] - ro['refine_start']} SparseAdam "
                       f"steps per frame here (one per stage-1 epoch from epoch "
-                      f"{ro['refine_start']}, lr {ro['lr_pose']:g} falling x0.1 twice), "
-                      f"against the paper's 200"
+                      f"{ro['refine_start']}, lr {ro['lr_pose']:g}"
+                      + (" falling x0.1 twice" if ro["refine_lr_decay"] else ", constant")
+                      + "), "
+                      "against the paper's 200"
                       + (f"; the knots (one every {ro['motion_knots']} frames) move with "
                          f"every frame beside them" if ro["motion_knots"] else "")
                       + "; the pose-error column shows how far they went.")

@@ -179,7 +179,8 @@ def _stage_configs(args):
                      mask=args.mask, background=args.bg, pose_file=pose_file,
                      w_offset=args.w_offset, w_pose_prior=args.pose_prior,
                      refine_start=args.refine_start, refine_depth=args.refine_depth,
-                     refine_mean_zero=args.refine_mean_zero)
+                     refine_mean_zero=args.refine_mean_zero,
+                     refine_lr_decay=args.refine_lr_decay)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
                       lpips_weights=args.lpips_weights, w_pose_feature=args.w_pose_feature)
     return tc, c2
@@ -307,6 +308,11 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
                    help="motion refinement's corrections keep a zero mean over the training "
                    "frames: a correction shared by every frame is what a change of the avatar "
                    "would do, so the images cannot pin it (default: no, the paper's)")
+    g.add_argument("--refine-lr-decay", action=argparse.BooleanOptionalAction,
+                   default=d1.refine_lr_decay,
+                   help="motion refinement's learning rate falls x0.1 twice (default: yes, "
+                   "the paper's); --no-refine-lr-decay keeps it: a frame's pose steps once "
+                   "an epoch, so a short schedule's decayed rate leaves the error in place")
     g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
     g.add_argument("--seed", type=int, default=0)
 

@@ -28,17 +28,18 @@ POSE_LR = 5e-3
 
 
 def motion_optim(params: list[torch.Tensor], lr: float, epochs: int,
-                 start: int = 0) -> Optim:
+                 start: int = 0, decay: bool = True) -> Optim:
     """The optimiser of per-frame pose and translation embeddings (sparse: SparseAdam moves
     only the frames of the batch; dense Adam would keep moving the others on stale
     momentum), its rate x0.1 at the paper's milestones scaled to the ``epochs - start``
-    epochs (steps) from ``start`` on; before epoch ``start`` it does not step."""
+    epochs (steps) from ``start`` on (``decay=False``: a constant rate); before epoch
+    ``start`` it does not step."""
     if not 0 <= start < epochs:
         raise ValueError(f"refine_start: must be in [0, {epochs}) (the epochs), got {start}")
     opt = torch.optim.SparseAdam(list(params), lr=lr)
-    return Optim("pose", opt, torch.optim.lr_scheduler.MultiStepLR(
-        opt, milestones=milestones(epochs - start), gamma=0.1),
-        start_epoch=start)
+    sched = torch.optim.lr_scheduler.MultiStepLR(
+        opt, milestones=milestones(epochs - start), gamma=0.1) if decay else None
+    return Optim("pose", opt, sched, start_epoch=start)
 
 
 def prior_term(pose: torch.Tensor, trans: torch.Tensor, est_pose: torch.Tensor,

@@ -62,6 +62,12 @@ class TrainConfig:
     #: motion refinement's corrections keep a zero mean over the training frames
     #: (:meth:`~gavatar_cl.avatar.model.AvatarModel.center_motion`; False: the paper's)
     refine_mean_zero: bool = False
+    #: motion refinement's learning rate falls x0.1 at the paper's milestones (True, the
+    #: paper's: 200 steps a frame there); False: it stays at ``lr_pose``. A frame's pose
+    #: steps once an epoch, so at a short budget the decayed rate leaves much of an
+    #: estimator's error in place (20 steps at 5e-3, x0.1 twice, move each rotation
+    #: component at most 2.2 degrees; the hard subject's error is 2.3 RMS a component)
+    refine_lr_decay: bool = True
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -205,7 +211,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                                 "gradient all-reduce sums per-frame rows only)")
         try:
             optims.append(motion_optim(model.motion_parameters(), train_cfg.lr_pose, e,
-                                       train_cfg.refine_start))
+                                       train_cfg.refine_start, train_cfg.refine_lr_decay))
         except ValueError as exc:
             raise TrainingError(str(exc)) from None
         if train_cfg.refine_mean_zero:
@@ -226,7 +232,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             + (f" (from epoch {train_cfg.refine_start}, prior weight "
                f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
                + ("" if train_cfg.refine_depth else ", depth held")
-               + (", zero-mean corrections" if train_cfg.refine_mean_zero else "") + ")"
+               + (", zero-mean corrections" if train_cfg.refine_mean_zero else "")
+               + ("" if train_cfg.refine_lr_decay else ", constant learning rate") + ")"
                if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
