@@ -123,7 +123,7 @@ def budget(args) -> dict:
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
 REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero",
-               "refine_lr_decay")
+               "refine_lr_decay", "refine_steps")
 
 
 def refine_options(args) -> dict:
@@ -131,7 +131,8 @@ def refine_options(args) -> dict:
     return {"lr_pose": args.lr_pose, "w_pose_prior": args.pose_prior,
             "refine_start": args.refine_start, "refine_depth": not args.no_refine_depth,
             "refine_mean_zero": args.refine_mean_zero,
-            "refine_lr_decay": not args.no_refine_lr_decay, "motion_knots": args.motion_knots}
+            "refine_lr_decay": not args.no_refine_lr_decay, "refine_steps": args.refine_steps,
+            "motion_knots": args.motion_knots}
 
 
 def configs(row: str, sched: dict, args):
@@ -377,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="keep the corrections' mean over the frames zero")
     g.add_argument("--no-refine-lr-decay", action="store_true",
                    help="keep the poses' learning rate (default: x0.1 twice, the paper's)")
+    g.add_argument("--refine-steps", type=int, default=TrainConfig.refine_steps, metavar="N",
+                   help="pose steps per iteration (N-1 of the poses alone; default 1)")
     g.add_argument("--motion-knots", type=int, default=AvatarConfig.motion_knots,
                    metavar="N", help="a temporally smooth correction, a knot every N frames")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
@@ -430,8 +433,10 @@ def main(argv: list[str] | None = None) -> int:
             "the shared machine had: the rows compare with each other, not with the demo.")
     ro = refine_options(args)
     d["notes"].append(f"Motion refinement moves a training frame's pose only when the frame "
-                      f"is in the batch: {sched['epochs'] - ro['refine_start']} SparseAdam "
-                      f"steps per frame here (one per stage-1 epoch from epoch "
+                      f"is in the batch: "
+                      f"{(sched['epochs'] - ro['refine_start']) * ro['refine_steps']} "
+                      f"SparseAdam steps per frame here ({ro['refine_steps']} per stage-1 "
+                      f"epoch from epoch "
                       f"{ro['refine_start']}, lr {ro['lr_pose']:g}"
                       + (" falling x0.1 twice" if ro["refine_lr_decay"] else ", constant")
                       + "), "

@@ -174,8 +174,50 @@ def test_cli_options_reach_the_run(subject, tmp_path):
                  "--feat-res", "32", "--mlp-width", "32", "--mlp-depth", "3",
                  "--mlp-skip", "2", "--pose-prior", "0.01", "--refine-start", "1",
                  "--no-refine-depth", "--refine-mean-zero", "--motion-knots", "4",
+                 "--no-refine-lr-decay", "--refine-steps", "2",
                  "--ckpt-every", "0", "--quiet"]) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["train"]["w_pose_prior"] == 0.01 and cfg["train"]["refine_start"] == 1
     assert cfg["train"]["refine_depth"] is False and cfg["train"]["refine_mean_zero"] is True
     assert cfg["model"]["motion_knots"] == 4 and cfg["model"]["motion_refinement"] is True
+    assert cfg["train"]["refine_lr_decay"] is False and cfg["train"]["refine_steps"] == 2
+
+
+def test_constant_rate_has_no_schedule():
+    """decay=False: no scheduler, the rate stays at lr through every epoch."""
+    w = torch.nn.Parameter(torch.zeros(4, 3))
+    o = motion_optim([w], 5e-3, epochs=20, start=4, decay=False)
+    assert o.scheduler is None and o.start_epoch == 4
+    assert o.optimizer.param_groups[0]["lr"] == 5e-3
+
+
+def test_constant_rate_moves_poses_further(subject, tmp_path):
+    """With the paper's decay over 6 epochs the rate falls x0.1 after 2 and 4; held at
+    5e-3 the poses move further from the estimate in the same iterations."""
+    rms = lambda x: float(x.pow(2).mean().sqrt())  # noqa: E731
+    decayed, _ = _train(subject, tmp_path / "d")
+    kept, _ = _train(subject, tmp_path / "k", refine_lr_decay=False)
+    assert rms(kept) > 1.5 * rms(decayed)
+
+
+def test_pose_only_steps(subject, tmp_path):
+    """refine_steps=3: the pose optimiser steps 3 times an iteration (2 alone, 1 with the
+    appearance), so the poses move further; the appearance's optimiser still once."""
+    rms = lambda x: float(x.pow(2).mean().sqrt())  # noqa: E731
+    one, _ = _train(subject, tmp_path / "one", epochs=2)
+    three, _ = _train(subject, tmp_path / "three", epochs=2, refine_steps=3)
+    ck = read_checkpoint(tmp_path / "three" / "stage1.pt")
+    opt = ck["optimizers"]
+    steps = {n: max(int(s["step"]) for s in o["state"].values()) for n, o in opt.items()}
+    assert steps == {"main": 2 * N_TRAIN, "pose": 3 * 2 * N_TRAIN}
+    assert rms(three) > 1.3 * rms(one)
+    with pytest.raises(TrainingError, match="refine_steps"):
+        train_stage1(subject, tmp_path / "bad", TrainConfig(epochs=2, refine_steps=0),
+                     AvatarConfig(**MODEL), progress=False)
+
+
+def test_pose_only_steps_are_off_without_refinement(subject, tmp_path):
+    """refine_steps does nothing when motion refinement is off: the poses stay stored."""
+    dp, dt = _train(subject, tmp_path / "off", epochs=1, refine_steps=3,
+                    model={"motion_refinement": False})
+    assert float(dp.abs().max()) == 0.0 and float(dt.abs().max()) == 0.0

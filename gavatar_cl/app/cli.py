@@ -180,7 +180,7 @@ def _stage_configs(args):
                      w_offset=args.w_offset, w_pose_prior=args.pose_prior,
                      refine_start=args.refine_start, refine_depth=args.refine_depth,
                      refine_mean_zero=args.refine_mean_zero,
-                     refine_lr_decay=args.refine_lr_decay)
+                     refine_lr_decay=args.refine_lr_decay, refine_steps=args.refine_steps)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
                       lpips_weights=args.lpips_weights, w_pose_feature=args.w_pose_feature)
     return tc, c2
@@ -313,6 +313,10 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
                    help="motion refinement's learning rate falls x0.1 twice (default: yes, "
                    "the paper's); --no-refine-lr-decay keeps it: a frame's pose steps once "
                    "an epoch, so a short schedule's decayed rate leaves the error in place")
+    g.add_argument("--refine-steps", type=_positive_int, default=d1.refine_steps, metavar="N",
+                   help="motion refinement's steps per iteration: N-1 of the batch's poses "
+                   "alone (the avatar frozen, the network not run again) before the joint "
+                   "one (default 1, the paper's)")
     g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
     g.add_argument("--seed", type=int, default=0)
 

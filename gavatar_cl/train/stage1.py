@@ -32,7 +32,7 @@ from gavatar_cl.runs import (
 )
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
-from gavatar_cl.train.losses import image_terms
+from gavatar_cl.train.losses import image_terms, weighted
 from gavatar_cl.train.motion import motion_optim, prior_term
 
 
@@ -68,6 +68,11 @@ class TrainConfig:
     #: estimator's error in place (20 steps at 5e-3, x0.1 twice, move each rotation
     #: component at most 2.2 degrees; the hard subject's error is 2.3 RMS a component)
     refine_lr_decay: bool = True
+    #: motion refinement's steps per iteration (1: the paper's, one with the appearance);
+    #: each extra one first moves the batch's poses alone against the current avatar
+    #: (stage 1's attributes decoded once, not differentiated: its cost is the render's,
+    #: not the network's)
+    refine_steps: int = 1
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -209,6 +214,9 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         if model_cfg.motion_knots and dist.active:
             raise TrainingError("motion_knots: not supported in a distributed job (the "
                                 "gradient all-reduce sums per-frame rows only)")
+        if train_cfg.refine_steps > 1 and dist.active:
+            raise TrainingError("refine_steps: only 1 in a distributed job (the pose-only "
+                                "steps would move each rank's copy of the poses apart)")
         try:
             optims.append(motion_optim(model.motion_parameters(), train_cfg.lr_pose, e,
                                        train_cfg.refine_start, train_cfg.refine_lr_decay))
@@ -217,6 +225,9 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         if train_cfg.refine_mean_zero:
             optims[-1].after_step = lambda: model.center_motion(est_pose, est_trans)
     prior = train_cfg.w_pose_prior if model_cfg.motion_refinement else 0.0
+    if train_cfg.refine_steps < 1:
+        raise TrainingError(f"refine_steps: must be >= 1, got {train_cfg.refine_steps}")
+    pose_steps = train_cfg.refine_steps - 1 if model_cfg.motion_refinement else 0
     iters_per_epoch = -(-n // (train_cfg.batch_size * dist.world))
     total = e * iters_per_epoch
     warm = train_cfg.scale_warmup_iters
@@ -233,7 +244,9 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
                + ("" if train_cfg.refine_depth else ", depth held")
                + (", zero-mean corrections" if train_cfg.refine_mean_zero else "")
-               + ("" if train_cfg.refine_lr_decay else ", constant learning rate") + ")"
+               + ("" if train_cfg.refine_lr_decay else ", constant learning rate")
+               + (f", {train_cfg.refine_steps} steps an iteration"
+                  if train_cfg.refine_steps > 1 else "") + ")"
                if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
@@ -248,29 +261,55 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         log(distributed.describe(dist, train_cfg.batch_size))
     lpips_net = load_lpips(train_cfg.lpips_weights, None if resume else log)
 
-    def step(idx, it, epoch):
-        e_idx = ext if ext.ndim == 2 else ext[idx]
+    def frame_motion(idx, e_idx):
         pose, trans = model.frame_pose(idx)
         if not train_cfg.refine_depth:  # no gradient along the axis: its depth stays
             axis = (e_idx[..., 2, :3] if e_idx.ndim == 3 else
                     e_idx[None, 2, :3].expand(len(idx), 3)).to(trans.dtype)
             delta = trans - est_trans[idx]
             trans = trans - (delta * axis).sum(-1, keepdim=True) * axis
+        return pose, trans
+
+    def photometric(idx, pose, trans, e_idx, it, epoch, decoded=None):
         ren = model.render(None, K, e_idx, size, size, pose=pose, trans=trans,
                            expression=model.frame_expression(idx),
-                           backend=train_cfg.backend, warmup=it < warm, bg=bg)
-        gt = images[idx]
-        pred = ren.images
-        d = ren.decoded
-        terms = image_terms(train_cfg, pred, gt, lpips_net, epoch >= lpips_from,
-                            train_cfg.backend)
-        terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
-        terms["scale"] = (train_cfg.w_scale, d.scales.mean())
-        terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
+                           backend=train_cfg.backend, warmup=it < warm, bg=bg,
+                           decoded=decoded)
+        return ren, image_terms(train_cfg, ren.images, images[idx], lpips_net,
+                                epoch >= lpips_from, train_cfg.backend)
+
+    def add_prior(terms, idx, pose, trans):
         if prior:
             terms["pose_prior"] = (prior, prior_term(pose, trans, est_pose[idx],
                                                      est_trans[idx]))
-        return pred, gt, terms, ren.timings
+        return terms
+
+    def pose_only_steps(idx, e_idx, it, epoch):
+        """``refine_steps - 1`` steps of the batch's poses alone (the avatar frozen)."""
+        o = optims[-1]
+        with torch.no_grad():
+            decoded = model.decode(it < warm)
+        for _ in range(pose_steps):
+            pose, trans = frame_motion(idx, e_idx)
+            _, terms = photometric(idx, pose, trans, e_idx, it, epoch, decoded)
+            o.optimizer.zero_grad(set_to_none=True)
+            weighted(add_prior(terms, idx, pose, trans)).backward()
+            o.optimizer.step()
+            if o.after_step is not None:
+                o.after_step()
+        o.optimizer.zero_grad(set_to_none=True)
+
+    def step(idx, it, epoch):
+        e_idx = ext if ext.ndim == 2 else ext[idx]
+        if pose_steps and epoch >= train_cfg.refine_start:
+            pose_only_steps(idx, e_idx, it, epoch)
+        pose, trans = frame_motion(idx, e_idx)
+        ren, terms = photometric(idx, pose, trans, e_idx, it, epoch)
+        d = ren.decoded
+        terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
+        terms["scale"] = (train_cfg.w_scale, d.scales.mean())
+        terms["feature"] = (train_cfg.w_feature, (model.features ** 2).mean())
+        return ren.images, images[idx], add_prior(terms, idx, pose, trans), ren.timings
 
     summary = fit(stage=1, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,
