@@ -123,7 +123,7 @@ def budget(args) -> dict:
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
 REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero",
-               "refine_lr_decay", "refine_steps")
+               "refine_lr_decay", "refine_steps", "refit_epoch", "refit_iters")
 
 
 def refine_options(args) -> dict:
@@ -132,6 +132,7 @@ def refine_options(args) -> dict:
             "refine_start": args.refine_start, "refine_depth": not args.no_refine_depth,
             "refine_mean_zero": args.refine_mean_zero,
             "refine_lr_decay": not args.no_refine_lr_decay, "refine_steps": args.refine_steps,
+            "refit_epoch": args.refit_epoch, "refit_iters": args.refit_iters,
             "motion_knots": args.motion_knots}
 
 
@@ -380,6 +381,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="keep the poses' learning rate (default: x0.1 twice, the paper's)")
     g.add_argument("--refine-steps", type=int, default=TrainConfig.refine_steps, metavar="N",
                    help="pose steps per iteration (N-1 of the poses alone; default 1)")
+    g.add_argument("--refit-epoch", type=int, default=TrainConfig.refit_epoch, metavar="E",
+                   help="fit every training pose to the frozen avatar at stage-1 epoch E "
+                   "(default 0: never)")
+    g.add_argument("--refit-iters", type=int, default=TrainConfig.refit_iters, metavar="N",
+                   help="the fit's steps a frame (default %(default)s)")
     g.add_argument("--motion-knots", type=int, default=AvatarConfig.motion_knots,
                    metavar="N", help="a temporally smooth correction, a knot every N frames")
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
@@ -441,6 +447,9 @@ def main(argv: list[str] | None = None) -> int:
                       + (" falling x0.1 twice" if ro["refine_lr_decay"] else ", constant")
                       + "), "
                       "against the paper's 200"
+                      + (f"; at epoch {ro['refit_epoch']} every pose is fitted to the frozen "
+                         f"avatar, {ro['refit_iters']} steps a frame" if ro["refit_epoch"]
+                         else "")
                       + (f"; the knots (one every {ro['motion_knots']} frames) move with "
                          f"every frame beside them" if ro["motion_knots"] else "")
                       + "; the pose-error column shows how far they went.")

@@ -302,6 +302,7 @@ def test_ablation_quick(tmp_path, report):
     assert d["motion_refinement"] == {"lr_pose": 5e-3, "w_pose_prior": 0.0, "refine_start": 0,
                                       "refine_depth": True, "refine_mean_zero": False,
                                       "refine_lr_decay": True, "refine_steps": 1,
+                                      "refit_epoch": 0, "refit_iters": 20,
                                       "motion_knots": 0}  # the paper's unless asked
     t = d["targets"]["box"]
     assert t["motion_refinement_recovers_half"]["gap_db"] == pytest.approx(

@@ -174,13 +174,14 @@ def test_cli_options_reach_the_run(subject, tmp_path):
                  "--feat-res", "32", "--mlp-width", "32", "--mlp-depth", "3",
                  "--mlp-skip", "2", "--pose-prior", "0.01", "--refine-start", "1",
                  "--no-refine-depth", "--refine-mean-zero", "--motion-knots", "4",
-                 "--no-refine-lr-decay", "--refine-steps", "2",
+                 "--no-refine-lr-decay", "--refine-steps", "2", "--refit-epoch", "1",
                  "--ckpt-every", "0", "--quiet"]) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["train"]["w_pose_prior"] == 0.01 and cfg["train"]["refine_start"] == 1
     assert cfg["train"]["refine_depth"] is False and cfg["train"]["refine_mean_zero"] is True
     assert cfg["model"]["motion_knots"] == 4 and cfg["model"]["motion_refinement"] is True
     assert cfg["train"]["refine_lr_decay"] is False and cfg["train"]["refine_steps"] == 2
+    assert cfg["train"]["refit_epoch"] == 1
 
 
 def test_constant_rate_has_no_schedule():
@@ -221,3 +222,19 @@ def test_pose_only_steps_are_off_without_refinement(subject, tmp_path):
     dp, dt = _train(subject, tmp_path / "off", epochs=1, refine_steps=3,
                     model={"motion_refinement": False})
     assert float(dp.abs().max()) == 0.0 and float(dt.abs().max()) == 0.0
+
+
+def test_refit_fits_every_frame_at_its_epoch(subject, tmp_path):
+    """refit_epoch=1: the log records the fit at epoch 2, its loss not above the loss
+    before; the poses stopped after epoch 1 plus the fit differ from those without it."""
+    run = tmp_path / "refit"
+    dp, _ = _train(subject, run, epochs=2, refit_epoch=1, refit_iters=3)
+    log = (run / "train.log").read_text()
+    line = next(x for x in log.splitlines() if "fitted to the frozen avatar, " in x)
+    before, after = (float(v) for v in line.split("loss ")[1].split(",")[0].split(" -> "))
+    assert after <= before
+    plain, _ = _train(subject, tmp_path / "plain", epochs=2)
+    assert float((dp - plain).abs().max()) > 1e-4
+    with pytest.raises(TrainingError, match="refit_epoch"):
+        train_stage1(subject, tmp_path / "bad", TrainConfig(epochs=2, refit_epoch=2),
+                     AvatarConfig(**MODEL), progress=False)

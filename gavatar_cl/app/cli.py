@@ -180,7 +180,8 @@ def _stage_configs(args):
                      w_offset=args.w_offset, w_pose_prior=args.pose_prior,
                      refine_start=args.refine_start, refine_depth=args.refine_depth,
                      refine_mean_zero=args.refine_mean_zero,
-                     refine_lr_decay=args.refine_lr_decay, refine_steps=args.refine_steps)
+                     refine_lr_decay=args.refine_lr_decay, refine_steps=args.refine_steps,
+                     refit_epoch=args.refit_epoch, refit_iters=args.refit_iters)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
                       lpips_weights=args.lpips_weights, w_pose_feature=args.w_pose_feature)
     return tc, c2
@@ -317,6 +318,12 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
                    help="motion refinement's steps per iteration: N-1 of the batch's poses "
                    "alone (the avatar frozen, the network not run again) before the joint "
                    "one (default 1, the paper's)")
+    g.add_argument("--refit-epoch", type=int, default=d1.refit_epoch, metavar="E",
+                   help="motion refinement: at the start of stage-1 epoch E every training "
+                   "frame's pose is fitted to its image with the avatar frozen, then "
+                   "training goes on from there (default 0: never)")
+    g.add_argument("--refit-iters", type=_positive_int, default=d1.refit_iters, metavar="N",
+                   help="the fit's steps a frame (default %(default)s)")
     g.add_argument("--ckpt-every", type=int, default=200, help="checkpoint every N iterations")
     g.add_argument("--seed", type=int, default=0)
 

@@ -33,7 +33,7 @@ from gavatar_cl.runs import (
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, TrainingError, fit, milestones
 from gavatar_cl.train.losses import image_terms, weighted
-from gavatar_cl.train.motion import motion_optim, prior_term
+from gavatar_cl.train.motion import motion_optim, prior_term, refine_poses
 
 
 @dataclasses.dataclass
@@ -73,6 +73,15 @@ class TrainConfig:
     #: (stage 1's attributes decoded once, not differentiated: its cost is the render's,
     #: not the network's)
     refine_steps: int = 1
+    #: motion refinement: at the start of this stage-1 epoch (0: never) every training
+    #: frame's pose is fitted to its image with the avatar frozen (``refit_iters`` steps,
+    #: :func:`~gavatar_cl.train.motion.refine_poses`, a frame kept as it was unless its loss
+    #: fell), then training goes on from the fitted poses. One step a visit moves a pose
+    #: against an avatar that changes between visits; many steps against one avatar
+    #: converge (the hard subject's posed-surface error 7.3 -> 5.1 cm in 30 steps against
+    #: the trained avatar, where the 20 in training left it at 7.4)
+    refit_epoch: int = 0
+    refit_iters: int = 20
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -214,6 +223,13 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         if model_cfg.motion_knots and dist.active:
             raise TrainingError("motion_knots: not supported in a distributed job (the "
                                 "gradient all-reduce sums per-frame rows only)")
+        if train_cfg.refit_epoch and dist.active:
+            raise TrainingError("refit_epoch: not supported in a distributed job (each rank "
+                                "would fit every frame)")
+        if not 0 <= train_cfg.refit_epoch < e or train_cfg.refit_iters < 1:
+            raise TrainingError(f"refit_epoch: must be in [0, {e}) (the epochs) with "
+                                f"refit_iters >= 1, got {train_cfg.refit_epoch} and "
+                                f"{train_cfg.refit_iters}")
         if train_cfg.refine_steps > 1 and dist.active:
             raise TrainingError("refine_steps: only 1 in a distributed job (the pose-only "
                                 "steps would move each rank's copy of the poses apart)")
@@ -228,6 +244,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
     if train_cfg.refine_steps < 1:
         raise TrainingError(f"refine_steps: must be >= 1, got {train_cfg.refine_steps}")
     pose_steps = train_cfg.refine_steps - 1 if model_cfg.motion_refinement else 0
+    refit_on = bool(model_cfg.motion_refinement and train_cfg.refit_epoch)
     iters_per_epoch = -(-n // (train_cfg.batch_size * dist.world))
     total = e * iters_per_epoch
     warm = train_cfg.scale_warmup_iters
@@ -246,7 +263,9 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                + (", zero-mean corrections" if train_cfg.refine_mean_zero else "")
                + ("" if train_cfg.refine_lr_decay else ", constant learning rate")
                + (f", {train_cfg.refine_steps} steps an iteration"
-                  if train_cfg.refine_steps > 1 else "") + ")"
+                  if train_cfg.refine_steps > 1 else "")
+               + (f", poses fitted to the frozen avatar at epoch {train_cfg.refit_epoch} "
+                  f"({train_cfg.refit_iters} steps)" if train_cfg.refit_epoch else "") + ")"
                if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
@@ -299,8 +318,34 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                 o.after_step()
         o.optimizer.zero_grad(set_to_none=True)
 
+    def refit(epoch):
+        """Fit every training frame's pose to its image with the avatar frozen; the
+        embeddings take the change (the knots' correction stays)."""
+        every = torch.arange(n)
+        with torch.no_grad():
+            pose, trans = frame_motion(every, ext)
+        r = refine_poses(model, images, K, ext, pose, trans, iterations=train_cfg.refit_iters,
+                         loss_cfg=train_cfg, lr=train_cfg.lr_pose, backend=train_cfg.backend,
+                         bg=bg, expression=model.frame_expression(every))
+        with torch.no_grad():
+            dp, dt = r.pose - pose, r.trans - trans
+            if not train_cfg.refine_depth:
+                axis = (ext[..., 2, :3] if ext.ndim == 3 else
+                        ext[None, 2, :3].expand(n, 3)).to(dt.dtype)
+                dt = dt - (dt * axis).sum(-1, keepdim=True) * axis
+            model.pose_embed.weight += dp.reshape(n, -1)
+            model.trans_embed.weight += dt
+        if train_cfg.refine_mean_zero:
+            model.center_motion(est_pose, est_trans)
+        log(f"stage 1 epoch {epoch + 1}: poses fitted to the frozen avatar, "
+            f"{train_cfg.refit_iters} steps a frame: loss {float(r.loss_before.mean()):.5f} "
+            f"-> {float(r.loss_after.mean()):.5f}, {r.kept_initial} of {n} frames left as "
+            f"they were, {r.seconds:.0f} s")
+
     def step(idx, it, epoch):
         e_idx = ext if ext.ndim == 2 else ext[idx]
+        if refit_on and epoch == train_cfg.refit_epoch and it == epoch * iters_per_epoch:
+            refit(epoch)
         if pose_steps and epoch >= train_cfg.refine_start:
             pose_only_steps(idx, e_idx, it, epoch)
         pose, trans = frame_motion(idx, e_idx)
