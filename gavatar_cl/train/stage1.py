@@ -64,9 +64,10 @@ class TrainConfig:
     refine_mean_zero: bool = False
     #: motion refinement's learning rate falls x0.1 at the paper's milestones (True, the
     #: paper's: 200 steps a frame there); False: it stays at ``lr_pose``. A frame's pose
-    #: steps once an epoch, so at a short budget the decayed rate leaves much of an
-    #: estimator's error in place (20 steps at 5e-3, x0.1 twice, move each rotation
-    #: component at most 2.2 degrees; the hard subject's error is 2.3 RMS a component)
+    #: steps once an epoch, so at a short budget the decayed rate moves each rotation
+    #: component at most 2.2 degrees (20 steps at 5e-3, x0.1 twice). Held, on the hard
+    #: subject at the demo's budget, the poses moved further but mostly in noise (the
+    #: posed surface 6.15 cm from the truth against 5.75 decayed; novel-pose PSNR -0.3 dB)
     refine_lr_decay: bool = True
     #: motion refinement's steps per iteration (1: the paper's, one with the appearance);
     #: each extra one first moves the batch's poses alone against the current avatar
@@ -78,8 +79,9 @@ class TrainConfig:
     #: :func:`~gavatar_cl.train.motion.refine_poses`, a frame kept as it was unless its loss
     #: fell), then training goes on from the fitted poses. One step a visit moves a pose
     #: against an avatar that changes between visits; many steps against one avatar
-    #: converge (the hard subject's posed-surface error 7.3 -> 5.1 cm in 30 steps against
-    #: the trained avatar, where the 20 in training left it at 7.4)
+    #: converge further (on the hard subject at the demo's budget, a fit at epoch 12 of 24
+    #: took the posed surface to 5.42 cm from the truth against 5.75 without, and the
+    #: training PSNR up 1 dB, but left novel-pose PSNR where it was)
     refit_epoch: int = 0
     refit_iters: int = 20
     w_l1: float = 0.8
