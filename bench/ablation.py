@@ -123,6 +123,7 @@ def budget(args) -> dict:
 #: The motion-refinement options (TrainConfig's, and AvatarConfig's motion_knots) given to
 #: every row that refines (--pose-prior, --refine-start, --no-refine-depth, --motion-knots).
 REFINE_KEYS = ("lr_pose", "w_pose_prior", "refine_start", "refine_depth", "refine_mean_zero",
+               "refine_mean_zero_rotations",
                "refine_lr_decay", "refine_steps", "refit_epoch", "refit_iters")
 
 
@@ -131,6 +132,7 @@ def refine_options(args) -> dict:
     return {"lr_pose": args.lr_pose, "w_pose_prior": args.pose_prior,
             "refine_start": args.refine_start, "refine_depth": not args.no_refine_depth,
             "refine_mean_zero": args.refine_mean_zero,
+            "refine_mean_zero_rotations": not args.no_refine_mean_zero_rotations,
             "refine_lr_decay": not args.no_refine_lr_decay, "refine_steps": args.refine_steps,
             "refit_epoch": args.refit_epoch, "refit_iters": args.refit_iters,
             "motion_knots": args.motion_knots}
@@ -377,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="hold the depth along the camera's axis")
     g.add_argument("--refine-mean-zero", action="store_true",
                    help="keep the corrections' mean over the frames zero")
+    g.add_argument("--no-refine-mean-zero-rotations", action="store_true",
+                   help="with --refine-mean-zero, centre the translations only")
     g.add_argument("--no-refine-lr-decay", action="store_true",
                    help="keep the poses' learning rate (default: x0.1 twice, the paper's)")
     g.add_argument("--refine-steps", type=int, default=TrainConfig.refine_steps, metavar="N",

@@ -301,6 +301,7 @@ def test_ablation_quick(tmp_path, report):
         err["stored_vertex_cm"])  # nothing refined: the surface stays where it was
     assert d["motion_refinement"] == {"lr_pose": 5e-3, "w_pose_prior": 0.0, "refine_start": 0,
                                       "refine_depth": True, "refine_mean_zero": False,
+                                      "refine_mean_zero_rotations": True,
                                       "refine_lr_decay": True, "refine_steps": 1,
                                       "refit_epoch": 0, "refit_iters": 20,
                                       "motion_knots": 0}  # the paper's unless asked

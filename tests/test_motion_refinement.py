@@ -166,6 +166,15 @@ def test_mean_zero_training_keeps_the_mean(subject, tmp_path):
     assert float(dp.mean(0).abs().max()) < 1e-5 and float(dt.mean(0).abs().max()) < 1e-6
 
 
+def test_mean_zero_translations_only(subject, tmp_path):
+    """refine_mean_zero_rotations=False: the translations' corrections keep a zero mean,
+    the rotations' need not."""
+    dp, dt = _train(subject, tmp_path / "mzt", refine_mean_zero=True,
+                    refine_mean_zero_rotations=False, epochs=2)
+    assert float(dt.mean(0).abs().max()) < 1e-6
+    assert float(dp.mean(0).abs().max()) > 1e-4
+
+
 def test_cli_options_reach_the_run(subject, tmp_path):
     """gavatar train's refinement options are stored in the run's config.json."""
     run = tmp_path / "cli"
@@ -175,6 +184,7 @@ def test_cli_options_reach_the_run(subject, tmp_path):
                  "--mlp-skip", "2", "--pose-prior", "0.01", "--refine-start", "1",
                  "--no-refine-depth", "--refine-mean-zero", "--motion-knots", "4",
                  "--no-refine-lr-decay", "--refine-steps", "2", "--refit-epoch", "1",
+                 "--no-refine-mean-zero-rotations",
                  "--ckpt-every", "0", "--quiet"]) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["train"]["w_pose_prior"] == 0.01 and cfg["train"]["refine_start"] == 1
@@ -182,6 +192,7 @@ def test_cli_options_reach_the_run(subject, tmp_path):
     assert cfg["model"]["motion_knots"] == 4 and cfg["model"]["motion_refinement"] is True
     assert cfg["train"]["refine_lr_decay"] is False and cfg["train"]["refine_steps"] == 2
     assert cfg["train"]["refit_epoch"] == 1
+    assert cfg["train"]["refine_mean_zero_rotations"] is False
 
 
 def test_constant_rate_has_no_schedule():

@@ -180,6 +180,7 @@ def _stage_configs(args):
                      w_offset=args.w_offset, w_pose_prior=args.pose_prior,
                      refine_start=args.refine_start, refine_depth=args.refine_depth,
                      refine_mean_zero=args.refine_mean_zero,
+                     refine_mean_zero_rotations=args.refine_mean_zero_rotations,
                      refine_lr_decay=args.refine_lr_decay, refine_steps=args.refine_steps,
                      refit_epoch=args.refit_epoch, refit_iters=args.refit_iters)
     c2 = Stage2Config(epochs=args.stage2_epochs, ckpt_every=args.ckpt_every, seed=args.seed,
@@ -309,6 +310,12 @@ def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
                    help="motion refinement's corrections keep a zero mean over the training "
                    "frames: a correction shared by every frame is what a change of the avatar "
                    "would do, so the images cannot pin it (default: no, the paper's)")
+    g.add_argument("--refine-mean-zero-rotations", action=argparse.BooleanOptionalAction,
+                   default=d1.refine_mean_zero_rotations,
+                   help="with --refine-mean-zero, the joint rotations' corrections are "
+                   "centred too (default: yes); --no-refine-mean-zero-rotations centres the "
+                   "translations only, leaving an estimator's mean rotation error to the "
+                   "images")
     g.add_argument("--refine-lr-decay", action=argparse.BooleanOptionalAction,
                    default=d1.refine_lr_decay,
                    help="motion refinement's learning rate falls x0.1 twice (default: yes, "

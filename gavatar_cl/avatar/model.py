@@ -261,21 +261,24 @@ class AvatarModel(nn.Module):
         return out
 
     @torch.no_grad()
-    def center_motion(self, pose: torch.Tensor, trans: torch.Tensor) -> None:
+    def center_motion(self, pose: torch.Tensor, trans: torch.Tensor,
+                      rotations: bool = True) -> None:
         """Shift the refined corrections so that their mean over the training frames is
         zero: ``frame_pose`` minus the given (estimated) ``pose`` [N, J, 3] and ``trans``
         [N, 3] then averages to zero. A correction shared by every frame is what a change
         of the avatar itself would do (a constant depth offset what a change of size does,
         a constant joint offset what a change of the canonical shape does), so the images
         cannot pin it and it drifts with the avatar; an estimator's error averages out over
-        a video."""
+        a video. ``rotations=False``: the translations only (a joint's mean rotation error
+        is then left for the images to correct)."""
         n = self.pose_embed.num_embeddings
         p, t = self.frame_pose(torch.arange(n))
         dp = (p.reshape(n, -1) - pose.reshape(n, -1)).mean(0)
         dt = (t - trans).mean(0)
         # a shift of every knot shifts every frame's correction by as much (the
         # interpolation weights sum to one); the per-frame embeddings take the rest
-        self.pose_embed.weight -= dp
+        if rotations:
+            self.pose_embed.weight -= dp
         self.trans_embed.weight -= dt
 
     def frame_pose(self, frames) -> tuple[torch.Tensor, torch.Tensor]:

@@ -62,6 +62,11 @@ class TrainConfig:
     #: motion refinement's corrections keep a zero mean over the training frames
     #: (:meth:`~gavatar_cl.avatar.model.AvatarModel.center_motion`; False: the paper's)
     refine_mean_zero: bool = False
+    #: with ``refine_mean_zero``, the joint rotations' corrections are centred too (True);
+    #: False: only the translations'. An estimator's mean rotation error over a video is
+    #: not zero (the hard subject's: 2.17 of its 4.14 degrees RMS a joint), and centring
+    #: keeps it; the shared translation drifts (1.2 cm on the hard subject) when free
+    refine_mean_zero_rotations: bool = True
     #: motion refinement's learning rate falls x0.1 at the paper's milestones (True, the
     #: paper's: 200 steps a frame there); False: it stays at ``lr_pose``. A frame's pose
     #: steps once an epoch, so at a short budget the decayed rate moves each rotation
@@ -241,7 +246,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         except ValueError as exc:
             raise TrainingError(str(exc)) from None
         if train_cfg.refine_mean_zero:
-            optims[-1].after_step = lambda: model.center_motion(est_pose, est_trans)
+            optims[-1].after_step = lambda: model.center_motion(
+                est_pose, est_trans, train_cfg.refine_mean_zero_rotations)
     prior = train_cfg.w_pose_prior if model_cfg.motion_refinement else 0.0
     if train_cfg.refine_steps < 1:
         raise TrainingError(f"refine_steps: must be >= 1, got {train_cfg.refine_steps}")
@@ -262,7 +268,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             + (f" (from epoch {train_cfg.refine_start}, prior weight "
                f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
                + ("" if train_cfg.refine_depth else ", depth held")
-               + (", zero-mean corrections" if train_cfg.refine_mean_zero else "")
+               + ((", zero-mean corrections" if train_cfg.refine_mean_zero_rotations else
+                   ", zero-mean translation corrections") if train_cfg.refine_mean_zero else "")
                + ("" if train_cfg.refine_lr_decay else ", constant learning rate")
                + (f", {train_cfg.refine_steps} steps an iteration"
                   if train_cfg.refine_steps > 1 else "")
@@ -338,7 +345,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             model.pose_embed.weight += dp.reshape(n, -1)
             model.trans_embed.weight += dt
         if train_cfg.refine_mean_zero:
-            model.center_motion(est_pose, est_trans)
+            model.center_motion(est_pose, est_trans, train_cfg.refine_mean_zero_rotations)
         log(f"stage 1 epoch {epoch + 1}: poses fitted to the frozen avatar, "
             f"{train_cfg.refit_iters} steps a frame: loss {float(r.loss_before.mean()):.5f} "
             f"-> {float(r.loss_after.mean()):.5f}, {r.kept_initial} of {n} frames left as "
