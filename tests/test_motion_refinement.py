@@ -166,6 +166,15 @@ def test_mean_zero_training_keeps_the_mean(subject, tmp_path):
     assert float(dp.mean(0).abs().max()) < 1e-5 and float(dt.mean(0).abs().max()) < 1e-6
 
 
+def test_mean_zero_translations_only(subject, tmp_path):
+    """refine_mean_zero_rotations=False: the translations' corrections keep a zero mean,
+    the rotations' need not."""
+    dp, dt = _train(subject, tmp_path / "mzt", refine_mean_zero=True,
+                    refine_mean_zero_rotations=False, epochs=2)
+    assert float(dt.mean(0).abs().max()) < 1e-6
+    assert float(dp.mean(0).abs().max()) > 1e-4
+
+
 def test_cli_options_reach_the_run(subject, tmp_path):
     """gavatar train's refinement options are stored in the run's config.json."""
     run = tmp_path / "cli"
@@ -174,8 +183,69 @@ def test_cli_options_reach_the_run(subject, tmp_path):
                  "--feat-res", "32", "--mlp-width", "32", "--mlp-depth", "3",
                  "--mlp-skip", "2", "--pose-prior", "0.01", "--refine-start", "1",
                  "--no-refine-depth", "--refine-mean-zero", "--motion-knots", "4",
+                 "--no-refine-lr-decay", "--refine-steps", "2", "--refit-epoch", "1",
+                 "--no-refine-mean-zero-rotations",
                  "--ckpt-every", "0", "--quiet"]) == 0
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["train"]["w_pose_prior"] == 0.01 and cfg["train"]["refine_start"] == 1
     assert cfg["train"]["refine_depth"] is False and cfg["train"]["refine_mean_zero"] is True
     assert cfg["model"]["motion_knots"] == 4 and cfg["model"]["motion_refinement"] is True
+    assert cfg["train"]["refine_lr_decay"] is False and cfg["train"]["refine_steps"] == 2
+    assert cfg["train"]["refit_epoch"] == 1
+    assert cfg["train"]["refine_mean_zero_rotations"] is False
+
+
+def test_constant_rate_has_no_schedule():
+    """decay=False: no scheduler, the rate stays at lr through every epoch."""
+    w = torch.nn.Parameter(torch.zeros(4, 3))
+    o = motion_optim([w], 5e-3, epochs=20, start=4, decay=False)
+    assert o.scheduler is None and o.start_epoch == 4
+    assert o.optimizer.param_groups[0]["lr"] == 5e-3
+
+
+def test_constant_rate_moves_poses_further(subject, tmp_path):
+    """With the paper's decay over 6 epochs the rate falls x0.1 after 2 and 4; held at
+    5e-3 the poses move further from the estimate in the same iterations."""
+    rms = lambda x: float(x.pow(2).mean().sqrt())  # noqa: E731
+    decayed, _ = _train(subject, tmp_path / "d")
+    kept, _ = _train(subject, tmp_path / "k", refine_lr_decay=False)
+    assert rms(kept) > 1.5 * rms(decayed)
+
+
+def test_pose_only_steps(subject, tmp_path):
+    """refine_steps=3: the pose optimiser steps 3 times an iteration (2 alone, 1 with the
+    appearance), so the poses move further; the appearance's optimiser still once."""
+    rms = lambda x: float(x.pow(2).mean().sqrt())  # noqa: E731
+    one, _ = _train(subject, tmp_path / "one", epochs=2)
+    three, _ = _train(subject, tmp_path / "three", epochs=2, refine_steps=3)
+    ck = read_checkpoint(tmp_path / "three" / "stage1.pt")
+    opt = ck["optimizers"]
+    steps = {n: max(int(s["step"]) for s in o["state"].values()) for n, o in opt.items()}
+    assert steps == {"main": 2 * N_TRAIN, "pose": 3 * 2 * N_TRAIN}
+    assert rms(three) > 1.3 * rms(one)
+    with pytest.raises(TrainingError, match="refine_steps"):
+        train_stage1(subject, tmp_path / "bad", TrainConfig(epochs=2, refine_steps=0),
+                     AvatarConfig(**MODEL), progress=False)
+
+
+def test_pose_only_steps_are_off_without_refinement(subject, tmp_path):
+    """refine_steps does nothing when motion refinement is off: the poses stay stored."""
+    dp, dt = _train(subject, tmp_path / "off", epochs=1, refine_steps=3,
+                    model={"motion_refinement": False})
+    assert float(dp.abs().max()) == 0.0 and float(dt.abs().max()) == 0.0
+
+
+def test_refit_fits_every_frame_at_its_epoch(subject, tmp_path):
+    """refit_epoch=1: the log records the fit at epoch 2, its loss not above the loss
+    before; the poses stopped after epoch 1 plus the fit differ from those without it."""
+    run = tmp_path / "refit"
+    dp, _ = _train(subject, run, epochs=2, refit_epoch=1, refit_iters=3)
+    log = (run / "train.log").read_text()
+    line = next(x for x in log.splitlines() if "fitted to the frozen avatar, " in x)
+    before, after = (float(v) for v in line.split("loss ")[1].split(",")[0].split(" -> "))
+    assert after <= before
+    plain, _ = _train(subject, tmp_path / "plain", epochs=2)
+    assert float((dp - plain).abs().max()) > 1e-4
+    with pytest.raises(TrainingError, match="refit_epoch"):
+        train_stage1(subject, tmp_path / "bad", TrainConfig(epochs=2, refit_epoch=2),
+                     AvatarConfig(**MODEL), progress=False)

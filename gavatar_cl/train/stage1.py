@@ -32,8 +32,8 @@ from gavatar_cl.runs import (
 )
 from gavatar_cl.train import distributed
 from gavatar_cl.train.loop import Optim, TrainingError, adam, fit, milestones
-from gavatar_cl.train.losses import frames, image_terms, mean_square
-from gavatar_cl.train.motion import motion_optim, prior_term
+from gavatar_cl.train.losses import frames, image_terms, mean_square, weighted
+from gavatar_cl.train.motion import motion_optim, prior_term, refine_poses
 
 
 @dataclasses.dataclass
@@ -62,6 +62,33 @@ class TrainConfig:
     #: motion refinement's corrections keep a zero mean over the training frames
     #: (:meth:`~gavatar_cl.avatar.model.AvatarModel.center_motion`; False: the paper's)
     refine_mean_zero: bool = False
+    #: with ``refine_mean_zero``, the joint rotations' corrections are centred too (True);
+    #: False: only the translations'. An estimator's mean rotation error over a video is
+    #: not zero (the hard subject's: 2.17 of its 4.14 degrees RMS a joint), and centring
+    #: keeps it; the shared translation drifts (1.2 cm on the hard subject) when free
+    refine_mean_zero_rotations: bool = True
+    #: motion refinement's learning rate falls x0.1 at the paper's milestones (True, the
+    #: paper's: 200 steps a frame there); False: it stays at ``lr_pose``. A frame's pose
+    #: steps once an epoch, so at a short budget the decayed rate moves each rotation
+    #: component at most 2.2 degrees (20 steps at 5e-3, x0.1 twice). Held, on the hard
+    #: subject at the demo's budget, the poses moved further but mostly in noise (the
+    #: posed surface 6.15 cm from the truth against 5.75 decayed; novel-pose PSNR -0.3 dB)
+    refine_lr_decay: bool = True
+    #: motion refinement's steps per iteration (1: the paper's, one with the appearance);
+    #: each extra one first moves the batch's poses alone against the current avatar
+    #: (stage 1's attributes decoded once, not differentiated: its cost is the render's,
+    #: not the network's)
+    refine_steps: int = 1
+    #: motion refinement: at the start of this stage-1 epoch (0: never) every training
+    #: frame's pose is fitted to its image with the avatar frozen (``refit_iters`` steps,
+    #: :func:`~gavatar_cl.train.motion.refine_poses`, a frame kept as it was unless its loss
+    #: fell), then training goes on from the fitted poses. One step a visit moves a pose
+    #: against an avatar that changes between visits; many steps against one avatar
+    #: converge further (on the hard subject at the demo's budget, a fit at epoch 12 of 24
+    #: took the posed surface to 5.42 cm from the truth against 5.75 without, and the
+    #: training PSNR up 1 dB, but left novel-pose PSNR where it was)
+    refit_epoch: int = 0
+    refit_iters: int = 20
     w_l1: float = 0.8
     w_dssim: float = 0.2
     w_lpips: float = 0.2  #: used only with ``lpips_weights``
@@ -203,14 +230,29 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         if model_cfg.motion_knots and dist.active:
             raise TrainingError("motion_knots: not supported in a distributed job (the "
                                 "gradient all-reduce sums per-frame rows only)")
+        if train_cfg.refit_epoch and dist.active:
+            raise TrainingError("refit_epoch: not supported in a distributed job (each rank "
+                                "would fit every frame)")
+        if not 0 <= train_cfg.refit_epoch < e or train_cfg.refit_iters < 1:
+            raise TrainingError(f"refit_epoch: must be in [0, {e}) (the epochs) with "
+                                f"refit_iters >= 1, got {train_cfg.refit_epoch} and "
+                                f"{train_cfg.refit_iters}")
+        if train_cfg.refine_steps > 1 and dist.active:
+            raise TrainingError("refine_steps: only 1 in a distributed job (the pose-only "
+                                "steps would move each rank's copy of the poses apart)")
         try:
             optims.append(motion_optim(model.motion_parameters(), train_cfg.lr_pose, e,
-                                       train_cfg.refine_start))
+                                       train_cfg.refine_start, train_cfg.refine_lr_decay))
         except ValueError as exc:
             raise TrainingError(str(exc)) from None
         if train_cfg.refine_mean_zero:
-            optims[-1].after_step = lambda: model.center_motion(est_pose, est_trans)
+            optims[-1].after_step = lambda: model.center_motion(
+                est_pose, est_trans, train_cfg.refine_mean_zero_rotations)
     prior = train_cfg.w_pose_prior if model_cfg.motion_refinement else 0.0
+    if train_cfg.refine_steps < 1:
+        raise TrainingError(f"refine_steps: must be >= 1, got {train_cfg.refine_steps}")
+    pose_steps = train_cfg.refine_steps - 1 if model_cfg.motion_refinement else 0
+    refit_on = bool(model_cfg.motion_refinement and train_cfg.refit_epoch)
     iters_per_epoch = -(-n // (train_cfg.batch_size * dist.world))
     total = e * iters_per_epoch
     warm = train_cfg.scale_warmup_iters
@@ -226,7 +268,13 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             + (f" (from epoch {train_cfg.refine_start}, prior weight "
                f"{train_cfg.w_pose_prior:g}, knots every {model_cfg.motion_knots} frames"
                + ("" if train_cfg.refine_depth else ", depth held")
-               + (", zero-mean corrections" if train_cfg.refine_mean_zero else "") + ")"
+               + ((", zero-mean corrections" if train_cfg.refine_mean_zero_rotations else
+                   ", zero-mean translation corrections") if train_cfg.refine_mean_zero else "")
+               + ("" if train_cfg.refine_lr_decay else ", constant learning rate")
+               + (f", {train_cfg.refine_steps} steps an iteration"
+                  if train_cfg.refine_steps > 1 else "")
+               + (f", poses fitted to the frozen avatar at epoch {train_cfg.refit_epoch} "
+                  f"({train_cfg.refit_iters} steps)" if train_cfg.refit_epoch else "") + ")"
                if model_cfg.motion_refinement else "")
             + (" (ground-truth poses)" if subject.poses_exact and
                not model_cfg.motion_refinement else "")
@@ -241,30 +289,83 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         log(distributed.describe(dist, train_cfg.batch_size))
     lpips_net = load_lpips(train_cfg.lpips_weights, None if resume else log)
 
-    def step(idx, it, epoch):
-        e_idx = ext if ext.ndim == 2 else ext[idx]
+    def frame_motion(idx, e_idx):
         pose, trans = model.frame_pose(idx)
         if not train_cfg.refine_depth:  # no gradient along the axis: its depth stays
             axis = (e_idx[..., 2, :3] if e_idx.ndim == 3 else
                     e_idx[None, 2, :3].expand(len(idx), 3)).to(trans.dtype)
             delta = trans - est_trans[idx]
             trans = trans - (delta * axis).sum(-1, keepdim=True) * axis
+        return pose, trans
+
+    def photometric(idx, pose, trans, e_idx, it, epoch, decoded=None, metrics=None):
         ren = model.render(None, K, e_idx, size, size, pose=pose, trans=trans,
                            expression=model.frame_expression(idx),
-                           backend=train_cfg.backend, warmup=it < warm, bg=bg)
-        gt = frames(images, idx)
-        pred = ren.images
-        d = ren.decoded
-        extras: dict = {}
-        terms = image_terms(train_cfg, pred, gt, lpips_net, epoch >= lpips_from,
-                            train_cfg.backend, metrics=extras)
-        terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
-        terms["scale"] = (train_cfg.w_scale, d.scales.mean())
-        terms["feature"] = (train_cfg.w_feature, mean_square(model.features))
+                           backend=train_cfg.backend, warmup=it < warm, bg=bg,
+                           decoded=decoded)
+        return ren, image_terms(train_cfg, ren.images, frames(images, idx), lpips_net,
+                                epoch >= lpips_from, train_cfg.backend, metrics=metrics)
+
+    def add_prior(terms, idx, pose, trans):
         if prior:
             terms["pose_prior"] = (prior, prior_term(pose, trans, est_pose[idx],
                                                      est_trans[idx]))
-        return pred, gt, terms, ren.timings, extras
+        return terms
+
+    def pose_only_steps(idx, e_idx, it, epoch):
+        """``refine_steps - 1`` steps of the batch's poses alone (the avatar frozen)."""
+        o = optims[-1]
+        with torch.no_grad():
+            decoded = model.decode(it < warm)
+        for _ in range(pose_steps):
+            pose, trans = frame_motion(idx, e_idx)
+            _, terms = photometric(idx, pose, trans, e_idx, it, epoch, decoded)
+            o.optimizer.zero_grad(set_to_none=True)
+            weighted(add_prior(terms, idx, pose, trans)).backward()
+            o.optimizer.step()
+            if o.after_step is not None:
+                o.after_step()
+        o.optimizer.zero_grad(set_to_none=True)
+
+    def refit(epoch):
+        """Fit every training frame's pose to its image with the avatar frozen; the
+        embeddings take the change (the knots' correction stays)."""
+        every = torch.arange(n)
+        with torch.no_grad():
+            pose, trans = frame_motion(every, ext)
+        r = refine_poses(model, images, K, ext, pose, trans, iterations=train_cfg.refit_iters,
+                         loss_cfg=train_cfg, lr=train_cfg.lr_pose, backend=train_cfg.backend,
+                         bg=bg, expression=model.frame_expression(every))
+        with torch.no_grad():
+            dp, dt = r.pose - pose, r.trans - trans
+            if not train_cfg.refine_depth:
+                axis = (ext[..., 2, :3] if ext.ndim == 3 else
+                        ext[None, 2, :3].expand(n, 3)).to(dt.dtype)
+                dt = dt - (dt * axis).sum(-1, keepdim=True) * axis
+            model.pose_embed.weight += dp.reshape(n, -1)
+            model.trans_embed.weight += dt
+        if train_cfg.refine_mean_zero:
+            model.center_motion(est_pose, est_trans, train_cfg.refine_mean_zero_rotations)
+        log(f"stage 1 epoch {epoch + 1}: poses fitted to the frozen avatar, "
+            f"{train_cfg.refit_iters} steps a frame: loss {float(r.loss_before.mean()):.5f} "
+            f"-> {float(r.loss_after.mean()):.5f}, {r.kept_initial} of {n} frames left as "
+            f"they were, {r.seconds:.0f} s")
+
+    def step(idx, it, epoch):
+        e_idx = ext if ext.ndim == 2 else ext[idx]
+        if refit_on and epoch == train_cfg.refit_epoch and it == epoch * iters_per_epoch:
+            refit(epoch)
+        if pose_steps and epoch >= train_cfg.refine_start:
+            pose_only_steps(idx, e_idx, it, epoch)
+        pose, trans = frame_motion(idx, e_idx)
+        extras: dict = {}
+        ren, terms = photometric(idx, pose, trans, e_idx, it, epoch, metrics=extras)
+        d = ren.decoded
+        terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
+        terms["scale"] = (train_cfg.w_scale, d.scales.mean())
+        terms["feature"] = (train_cfg.w_feature, mean_square(model.features))
+        return (ren.images, frames(images, idx), add_prior(terms, idx, pose, trans),
+                ren.timings, extras)
 
     summary = fit(stage=1, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,
