@@ -192,6 +192,24 @@ def test_stage2_trains_on_stage1_output(trained, trained2):
                            ck1["model"]["pose_encoder.out.weight"])
 
 
+def test_stage2_constant_rate_and_trained_features(trained, tmp_path):
+    """``lr_steps=False`` keeps the rate (the default steps it x0.1 twice) and
+    ``train_features`` trains the feature tensor (frozen by default)."""
+    lrs = {}
+    for steps in (True, False):
+        run = tmp_path / f"steps_{steps}"
+        shutil.copytree(trained[0], run)
+        train_stage2(run, Stage2Config(epochs=3, ckpt_every=0, lr_warmup=0, lr_steps=steps,
+                                       train_features=not steps), progress=False)
+        lrs[steps] = [float(line.rsplit("lr ", 1)[1]) for line in
+                      (run / "train.log").read_text().splitlines() if "stage 2 epoch" in line]
+        ck, ck1 = read_checkpoint(run / "stage2.pt"), read_checkpoint(run / "stage1.pt")
+        assert torch.equal(ck["model"]["features"], ck1["model"]["features"]) == steps
+        assert torch.equal(ck["model"]["pose_embed.weight"], ck1["model"]["pose_embed.weight"])
+    assert lrs[False] == [Stage2Config.lr_network] * 3
+    assert lrs[True][-1] == pytest.approx(Stage2Config.lr_network * 0.01)
+
+
 def test_export_has_refined_train_poses_and_test_split(subject, tmp_path):
     run = tmp_path / "r"
     mc = AvatarConfig(**{**MODEL, "motion_refinement": True})

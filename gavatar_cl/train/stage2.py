@@ -58,6 +58,11 @@ class Stage2Config:
     w_feature: float = 1.0  #: on the pose-conditioned feature tensor
     w_pose_feature: float = 10.0
     lr_warmup: int = 100  #: iterations of linear learning-rate ramp (stage 2 starts trained)
+    #: the paper's x0.1 steps at 1/3 and 2/3 of the epochs; False: a constant rate
+    lr_steps: bool = True
+    #: train stage 1's feature tensor too (at stage 1's rate, lr_features), beside the
+    #: encoder and decoder; the paper freezes it
+    train_features: bool = False
     ckpt_every: int = 200
     seed: int = 0
 
@@ -154,18 +159,21 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     bg = render_background(cfg, subject)
     n = len(tr)
 
-    # Frozen: the feature tensor and the (refined) poses; trained: encoder and decoder.
-    model.features.requires_grad_(False)
+    # Frozen: the (refined) poses and, unless train_features, the feature tensor;
+    # trained: encoder and decoder.
+    model.features.requires_grad_(cfg2.train_features)
     for p in model.motion_parameters():
         p.requires_grad_(False)
     model.use_pose_encoder = True
     torch.manual_seed(cfg2.seed + 1)
-    opt = torch.optim.Adam([
-        {"params": model.network_parameters(), "lr": cfg2.lr_network},
-        {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}])
+    groups = [{"params": model.network_parameters(), "lr": cfg2.lr_network},
+              {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}]
+    if cfg2.train_features:
+        groups.append({"params": [model.features], "lr": train_cfg.lr_features})
+    opt = torch.optim.Adam(groups)
     e = cfg2.epochs
     optims = [Optim("main", opt, torch.optim.lr_scheduler.MultiStepLR(
-        opt, milestones=milestones(e), gamma=0.1))]
+        opt, milestones=milestones(e) if cfg2.lr_steps else [], gamma=0.1))]
     w_off = cfg2.w_offset if cfg2.w_offset is not None else \
         offset_weight(train_cfg, train_cfg.epochs - 1)
     if not resume:
