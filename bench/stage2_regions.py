@@ -72,13 +72,17 @@ def renders(run: Path, stage: int, split: str):
     true = load_true_poses(subject.root, split)
     pose = torch.as_tensor(true["body_pose"], dtype=torch.float32).reshape(len(sp), -1, 3)
     trans = torch.as_tensor(true["trans"], dtype=torch.float32)
-    out = []
+    out, alpha = [], []
     for i in range(len(sp)):
         e = ext[i] if ext.ndim == 3 else ext
-        out.append(model.render(None, K, e, size, size, pose=pose[i:i + 1],
-                                trans=trans[i:i + 1], backend=cfg["backend"], bg=bg)
-                   .images[0].clamp(0, 1))
-    return torch.stack(out), images, K, ext, cfg, subject
+        a, b = (model.render(None, K, e, size, size, pose=pose[i:i + 1],
+                             trans=trans[i:i + 1], backend=cfg["backend"], bg=c)
+                .images[0] for c in (bg, (0.0, 0.0, 0.0)))
+        out.append(a.clamp(0, 1))
+        # the avatar's coverage: what the background shows through, over the background
+        alpha.append(1 - ((a - b) / torch.tensor(bg).clamp(min=1e-3)[:, None, None])
+                     .mean(0))
+    return torch.stack(out), torch.stack(alpha), images, K, ext, cfg, subject
 
 
 def _psnr(se_sum: float, count: int) -> float:
@@ -87,10 +91,11 @@ def _psnr(se_sum: float, count: int) -> float:
 
 def analyse(run: Path, split: str, regions_cache: dict, png: Path | None = None) -> dict:
     res = {}
-    se, imgs = {}, {}
+    se, imgs, cover = {}, {}, {}
     for stage in (1, 2):
-        ren, gt, K, ext, cfg, subject = renders(run, stage, split)
+        ren, alpha, gt, K, ext, cfg, subject = renders(run, stage, split)
         imgs[stage] = ren
+        cover[stage] = (alpha >= 0.5).numpy()
         se[stage] = ((ren - gt) ** 2).mean(1).numpy()  # [N, H, W]
     key = (str(subject.root), split)
     if key not in regions_cache:
@@ -106,6 +111,13 @@ def analyse(run: Path, split: str, regions_cache: dict, png: Path | None = None)
             s = float(e[m].sum())
             r[nm] = {"pixels_share": float(m.mean()), "error_share": s / tot,
                      "psnr": _psnr(s, int(m.sum()))}
+        # where the avatar's silhouette is wrong: the subject's pixels it leaves
+        # uncovered (the skirt's, the rest's) and the background it covers
+        c = cover[stage]
+        sub = {"skirt_uncovered": names["skirt"] & ~c, "body_uncovered": names["body"] & ~c,
+               "background_covered": names["background"] & c}
+        for nm, m in sub.items():
+            r[nm] = {"pixels_share": float(m.mean()), "error_share": float(e[m].sum()) / tot}
         res[f"stage{stage}"] = r
     sk = names["skirt"]
     per = []
@@ -166,7 +178,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{run} {st}: " + "; ".join(
                 f"{nm} {r[st][nm]['pixels_share']:.3f} px, {r[st][nm]['error_share']:.3f} "
                 f"err, {r[st][nm]['psnr']:.2f} dB" for nm in ("background", "body", "skirt",
-                                                              "hair")), flush=True)
+                                                              "hair")) + "; silhouette: " +
+                  ", ".join(f"{nm} {r[st][nm]['pixels_share']:.3f} px, "
+                            f"{r[st][nm]['error_share']:.3f} err" for nm in
+                            ("skirt_uncovered", "body_uncovered", "background_covered")),
+                  flush=True)
         print(f"{run} gain: " + ", ".join(f"{k} {v:+.2f}" for k, v in r["gain_db"].items()))
     return 0
 

@@ -28,7 +28,7 @@ from gavatar_cl.train import (
     train_stage2,
 )
 from gavatar_cl.train.stage1 import TrainConfig
-from gavatar_cl.train.stage2 import read_export
+from gavatar_cl.train.stage2 import boundary_keep, read_export
 
 # A small decoder and UV map (2558 Gaussians) so that an iteration takes ~0.1 s here.
 MODEL = dict(query_res=64, feat_channels=16, feat_res=32, mlp_width=32, mlp_depth=3,
@@ -208,6 +208,28 @@ def test_stage2_constant_rate_and_trained_features(trained, tmp_path):
         assert torch.equal(ck["model"]["pose_embed.weight"], ck1["model"]["pose_embed.weight"])
     assert lrs[False] == [Stage2Config.lr_network] * 3
     assert lrs[True][-1] == pytest.approx(Stage2Config.lr_network * 0.01)
+
+
+def test_boundary_keep_masks_a_band_around_the_mask_edge():
+    """mask_band's map: 0 within the band of the (resized) mask's boundary, 1 elsewhere."""
+    class Split:
+        def __len__(self):
+            return 1
+
+        def mask(self, i):
+            m = np.zeros((64, 64), np.uint8)
+            m[16:48, 16:48] = 255
+            return m
+
+    k = boundary_keep(Split(), 32, 2)[0, 0]  # the square is rows/cols 8..23 at 32 px
+    assert k.shape == (32, 32)
+    assert k[16, 16] == 1 and k[0, 0] == 1  # deep inside, far outside
+    for r in (6, 7, 8, 9, 23, 24, 25):
+        assert k[r, 16] == 0, r  # the band: 2 px either side of the edge
+    assert k[5, 16] == 1 and k[10, 16] == 1 and k[26, 16] == 1
+    assert torch.equal(boundary_keep(Split(), 32, 0), torch.ones(1, 1, 32, 32))
+    with pytest.raises(ValueError, match="mask_band"):
+        boundary_keep(Split(), 32, -1)
 
 
 def test_export_has_refined_train_poses_and_test_split(subject, tmp_path):

@@ -15,6 +15,7 @@ import dataclasses
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -63,6 +64,10 @@ class Stage2Config:
     #: train stage 1's feature tensor too (at stage 1's rate, lr_features), beside the
     #: encoder and decoder; the paper freezes it
     train_features: bool = False
+    #: pixels (at the training size) either side of each training mask's boundary left out
+    #: of the photometric loss: a segmenter's mask errors there are a function of the frame,
+    #: so of its pose, and the pose encoder can learn them (0: none, the paper's)
+    mask_band: int = 0
     ckpt_every: int = 200
     seed: int = 0
 
@@ -107,6 +112,20 @@ def read_export(run: str | os.PathLike, split: str, n: int) -> dict[str, torch.T
     if d["pose"].shape[0] != n:
         raise RunError(f"{path}: {d['pose'].shape[0]} frames, the {split} split has {n}")
     return d
+
+
+def boundary_keep(split, size: int, band: int) -> torch.Tensor:
+    """[N, 1, S, S] float: 0 within ``band`` pixels of each frame's mask boundary (the
+    mask resized to the training size S), 1 elsewhere."""
+    if band < 0:
+        raise ValueError(f"mask_band: must be >= 0, got {band}")
+    kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    out = []
+    for i in range(len(split)):
+        m = cv2.resize(split.mask(i), (size, size), interpolation=cv2.INTER_AREA) >= 128
+        m = m.astype(np.uint8)
+        out.append(cv2.dilate(m, kernel) == cv2.erode(m, kernel))
+    return torch.from_numpy(np.stack(out)).float()[:, None]
 
 
 def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
@@ -158,6 +177,7 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     images, K, ext, _, _ = training_images(tr, cfg, size, model.body.num_joints)
     bg = render_background(cfg, subject)
     n = len(tr)
+    keep = boundary_keep(tr, size, cfg2.mask_band) if cfg2.mask_band else None
 
     # Frozen: the (refined) poses and, unless train_features, the feature tensor;
     # trained: encoder and decoder.
@@ -191,6 +211,9 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
                            expression=model.frame_expression(idx))
         gt = images[idx]
         pred = ren.images
+        if keep is not None:  # the band shows the truth: no loss, no gradient there
+            k = keep[idx]
+            pred = pred * k + gt * (1 - k)
         d = ren.decoded
         terms = image_terms(cfg2, pred, gt, lpips_net, True, train_cfg.backend)
         terms["offset"] = (w_off, (d.offsets ** 2).sum(-1).mean())
