@@ -117,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     print_environment(env)
     out = io.read_json(args.json) if Path(args.json).is_file() else {}
     d = {"command": command("stage2_sweep.py", argv), "environment": env,
-         "base": str(args.base), "variants": out.get("variants", {})}
+         "base": str(args.base), "variants": out.get("variants", {}),
+         **({"stage1": out["stage1"]} if "stage1" in out else {})}
     if args.stage1:
         s1dir = args.work / "stage1"
         if not (s1dir / "stage1.pt").is_file():

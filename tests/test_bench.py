@@ -308,3 +308,47 @@ def test_ablation_quick(tmp_path, report):
         - rows["no_motion_refinement"]["scores"]["novel_pose"]["box"]["psnr"])
     assert isinstance(t["stage2_gains_1db"]["met"], bool)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stage2_sweep_and_regions(tmp_path):
+    """bench/stage2_sweep.py trains a stage-2 variant on a copy of a run's stage 1 (the run
+    is left as it was) and scores it as the ablation does; bench/stage2_regions.py splits
+    its novel-pose error by region (shares summing to one)."""
+    from gavatar_cl.app.cli import main
+    from gavatar_cl.avatar import AvatarConfig
+    from gavatar_cl.train import train_stage1
+    from gavatar_cl.train.stage1 import TrainConfig
+
+    subj, base = tmp_path / "hard", tmp_path / "base"
+    assert main(["synth", "--out", str(subj), "--preset", "hard", "--quiet", "--size", "64",
+                 "--train", "4", "--test", "2", "--novel-pose", "2", "--novel-view", "0",
+                 "--supersample", "1"]) == 0
+    train_stage1(subj, base, TrainConfig(epochs=1, ckpt_every=0, pose_file="body_parms_true.npz"),
+                 AvatarConfig(query_res=64, feat_channels=16, feat_res=32, mlp_width=32,
+                              mlp_depth=3, mlp_skip=2, encoder_width=8, encoder_depth=2),
+                 progress=False)
+    before = sorted(p.name for p in base.iterdir())
+    out = tmp_path / "sweep.json"
+    cmd = [sys.executable, str(ROOT / "bench" / "stage2_sweep.py"), "--base", str(base),
+           "--work", str(tmp_path / "work"), "--json", str(out), "--stage1", "--quiet",
+           "--variant", "flat:epochs=1,lr_steps=0,w_pose_feature=1"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    d = json.loads(out.read_text())
+    assert sorted(p.name for p in base.iterdir()) == before  # the base run is not written
+    v = d["variants"]["flat"]
+    assert v["stage2"]["lr_steps"] is False and v["stage2"]["w_pose_feature"] == 1.0
+    assert v["stage2_seconds"] > 0
+    for s in (v["scores"], d["stage1"]["scores"]):
+        assert 5 < s["novel_pose"]["psnr"] < 60 and s["novel_pose"]["poses"] == "true"
+    out2 = tmp_path / "regions.json"
+    res = subprocess.run([sys.executable, str(ROOT / "bench" / "stage2_regions.py"), "--run",
+                          v["run"], "--json", str(out2), "--png", str(tmp_path / "r.png")],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    r = json.loads(out2.read_text())["runs"][v["run"]]
+    for st in ("stage1", "stage2"):
+        assert sum(r[st][k]["error_share"] for k in ("background", "body", "skirt", "hair")) \
+            == pytest.approx(1, abs=1e-6)
+        assert r[st]["skirt"]["pixels_share"] > 0  # the hard subject's skirt is seen
+    assert (tmp_path / "r.png").stat().st_size > 0

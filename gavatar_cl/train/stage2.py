@@ -66,7 +66,9 @@ class Stage2Config:
     train_features: bool = False
     #: pixels (at the training size) either side of each training mask's boundary left out
     #: of the photometric loss: a segmenter's mask errors there are a function of the frame,
-    #: so of its pose, and the pose encoder can learn them (0: none, the paper's)
+    #: so of its pose, and the pose encoder can learn them (0: none, the paper's). Measured
+    #: on the hard subject (bench/results/stage2_sweep.json): 2 px at 256 lost 0.9 dB on
+    #: novel poses -- the boundary is also where the silhouette is learnt
     mask_band: int = 0
     ckpt_every: int = 200
     seed: int = 0
