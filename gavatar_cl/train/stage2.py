@@ -15,6 +15,7 @@ import dataclasses
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -58,6 +59,17 @@ class Stage2Config:
     w_feature: float = 1.0  #: on the pose-conditioned feature tensor
     w_pose_feature: float = 10.0
     lr_warmup: int = 100  #: iterations of linear learning-rate ramp (stage 2 starts trained)
+    #: the paper's x0.1 steps at 1/3 and 2/3 of the epochs; False: a constant rate
+    lr_steps: bool = True
+    #: train stage 1's feature tensor too (at stage 1's rate, lr_features), beside the
+    #: encoder and decoder; the paper freezes it
+    train_features: bool = False
+    #: pixels (at the training size) either side of each training mask's boundary left out
+    #: of the photometric loss: a segmenter's mask errors there are a function of the frame,
+    #: so of its pose, and the pose encoder can learn them (0: none, the paper's). Measured
+    #: on the hard subject (bench/results/stage2_sweep.json): 2 px at 256 lost 0.9 dB on
+    #: novel poses -- the boundary is also where the silhouette is learnt
+    mask_band: int = 0
     ckpt_every: int = 200
     seed: int = 0
 
@@ -102,6 +114,20 @@ def read_export(run: str | os.PathLike, split: str, n: int) -> dict[str, torch.T
     if d["pose"].shape[0] != n:
         raise RunError(f"{path}: {d['pose'].shape[0]} frames, the {split} split has {n}")
     return d
+
+
+def boundary_keep(split, size: int, band: int) -> torch.Tensor:
+    """[N, 1, S, S] float: 0 within ``band`` pixels of each frame's mask boundary (the
+    mask resized to the training size S), 1 elsewhere."""
+    if band < 0:
+        raise ValueError(f"mask_band: must be >= 0, got {band}")
+    kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+    out = []
+    for i in range(len(split)):
+        m = cv2.resize(split.mask(i), (size, size), interpolation=cv2.INTER_AREA) >= 128
+        m = m.astype(np.uint8)
+        out.append(cv2.dilate(m, kernel) == cv2.erode(m, kernel))
+    return torch.from_numpy(np.stack(out)).float()[:, None]
 
 
 def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
@@ -153,19 +179,23 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
     images, K, ext, _, _ = training_images(tr, cfg, size, model.body.num_joints)
     bg = render_background(cfg, subject)
     n = len(tr)
+    keep = boundary_keep(tr, size, cfg2.mask_band) if cfg2.mask_band else None
 
-    # Frozen: the feature tensor and the (refined) poses; trained: encoder and decoder.
-    model.features.requires_grad_(False)
+    # Frozen: the (refined) poses and, unless train_features, the feature tensor;
+    # trained: encoder and decoder.
+    model.features.requires_grad_(cfg2.train_features)
     for p in model.motion_parameters():
         p.requires_grad_(False)
     model.use_pose_encoder = True
     torch.manual_seed(cfg2.seed + 1)
-    opt = adam([
-        {"params": model.network_parameters(), "lr": cfg2.lr_network},
-        {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}])
+    groups = [{"params": model.network_parameters(), "lr": cfg2.lr_network},
+              {"params": list(model.pose_encoder.parameters()), "lr": cfg2.lr_encoder}]
+    if cfg2.train_features:
+        groups.append({"params": [model.features], "lr": train_cfg.lr_features})
+    opt = adam(groups)
     e = cfg2.epochs
     optims = [Optim("main", opt, torch.optim.lr_scheduler.MultiStepLR(
-        opt, milestones=milestones(e), gamma=0.1))]
+        opt, milestones=milestones(e) if cfg2.lr_steps else [], gamma=0.1))]
     w_off = cfg2.w_offset if cfg2.w_offset is not None else \
         offset_weight(train_cfg, train_cfg.epochs - 1)
     if not resume:
@@ -184,6 +214,9 @@ def train_stage2(out: str | os.PathLike, cfg2: Stage2Config | None = None, *,
                            expression=model.frame_expression(idx))
         gt = frames(images, idx)
         pred = ren.images
+        if keep is not None:  # the band shows the truth: no loss, no gradient there
+            k = keep[idx]
+            pred = pred * k + gt * (1 - k)
         d = ren.decoded
         extras: dict = {}
         terms = image_terms(cfg2, pred, gt, lpips_net, True, train_cfg.backend,
