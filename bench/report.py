@@ -232,11 +232,39 @@ def ablation_section(d: dict) -> list[str]:
     return out
 
 
+def train_ab_section(d: dict) -> list[str]:
+    """train_ab_*.json: training iterations of checkouts side by side, interleaved."""
+    names = ", ".join(f"{v['name']} = `{Path(v['checkout']).name}`"
+                      + (f" ({', '.join(f'{k}={x}' for k, x in v['env'].items())})"
+                         if v.get("env") else "") for v in d["variants"])
+    loads = [r["loadavg"][0] for r in d.get("loadavg", [])]
+    load = f"; load average {min(loads):.1f}-{max(loads):.1f}" if loads else ""
+    return [_made(d, f"; {d['image_size']} px, {d['rounds']} rounds alternating the "
+                     f"variants ({names}){load}") + ":", ""] + tables.TRAIN_AB.markdown(d)
+
+
+def stage2_sweep_section(d: dict) -> list[str]:
+    """stage2_sweep.json: stage-2 variants retrained from one stage 1, scored as ablation."""
+    s1 = d["stage1"]["scores"]["novel_pose"]
+    out = [_made(d) + ":", "", "| variant | overrides | stage-2 s | novel pose PSNR frame / "
+           "box | gain over stage 1 |", "|---|---|---|---|---|"]
+    for name, v in d["variants"].items():
+        n = v["scores"]["novel_pose"]
+        ov = ", ".join(f"{k}={x}" for k, x in v["overrides"].items()) or "(the demo's)"
+        out.append(f"| {name} | {ov} | {v['stage2_seconds']:.0f} | {n['psnr']:.2f} / "
+                   f"{n['box_psnr']:.2f} | {n['psnr'] - s1['psnr']:+.2f} |")
+    out += ["", f"Stage 1 (the base): novel pose {s1['psnr']:.2f} / {s1['box_psnr']:.2f} dB. "
+            + d["base_note"]]
+    return out + [f"- {note}" for note in d.get("notes", [])]
+
 #: (result file, its section) in the README's order; the first benchmarks' sections say
 #: when their JSON is missing, the newer ones are left out until it exists
 SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("sort", sort_section, True), ("skin", skin_section, True),
             ("ssim", ssim_section, False),
+            ("train_ab_quiet2", lambda d: ["Training iterations: this stop's code (after) "
+                                           "against the last stop's main (6bf84af):", ""]
+             + train_ab_section(d), False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
             ("pareto", pareto_section, False), ("ablation", ablation_section, False),
@@ -248,7 +276,14 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
                                            "stage 1:", ""] + ablation_section(d), False),
             ("ablation_demo", lambda d: ["At the demo's budget (the exercise subject, "
                                          "refinement with its controls):", ""]
-             + ablation_section(d), False)]
+             + ablation_section(d), False),
+            ("ablation_demo2", lambda d: ["At the demo's budget with refinement's refit "
+                                          "(`--refit-epoch 12`, translations centred only):",
+                                          ""] + ablation_section(d), False),
+            ("stage2_sweep", lambda d: ["Stage 2's options at the demo's budget, each "
+                                        "retrained from the true-pose row's stage 1 (where "
+                                        "no pose error hides stage 2's gain):", ""]
+             + stage2_sweep_section(d), False)]
 
 
 def block() -> str:

@@ -225,6 +225,24 @@ TRAIN_TIME = Table(
          "step; other: the loop's bookkeeping, not in total)")
 
 
+# --- bench/train_ab.py --------------------------------------------------------------------
+TRAIN_AB_PHASES = ("network", "skinning", "rasterize", "loss", "backward", "optimizer", "total")
+
+
+def _train_ab_rows(d: dict) -> list[dict]:
+    return [{"stage": st, "name": v["name"], **v[f"stage{st}_ms"],
+             "ratio": v.get(f"stage{st}_ratio"), "min": v.get(f"stage{st}_min_total_ms")}
+            for st in (1, 2) for v in d["variants"]]
+
+
+TRAIN_AB = Table(
+    [Col("stage", "stage"), Col("variant", "name", left=True)]
+    + [Col(f"{k} ms", k, "{:.1f}", k) for k in TRAIN_AB_PHASES]
+    + [Col("ratio", "ratio", "{:.2f}x"), Col("fastest ms", "min", "{:.1f}", "min")],
+    rows=_train_ab_rows,
+    note="(ms per training iteration, medians over the rounds; ratio: total / the first "
+         "variant's)")
+
 def _front(d: dict) -> Callable[[dict], str]:
     fr = d["fronts"]
     return lambda r: (("F" if r["name"] in fr["fps_vs_test_psnr"] else "")
