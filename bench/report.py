@@ -280,6 +280,8 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("ablation_demo2", lambda d: ["At the demo's budget with refinement's refit "
                                           "(`--refit-epoch 12`, translations centred only):",
                                           ""] + ablation_section(d), False),
+            ("ablation_demo2_refit40", lambda d: ["The same with 40 refit steps a frame:", ""]
+             + ablation_section(d), False),
             ("stage2_sweep", lambda d: ["Stage 2's options at the demo's budget, each "
                                         "retrained from the true-pose row's stage 1 (where "
                                         "no pose error hides stage 2's gain):", ""]
