@@ -194,7 +194,8 @@ def demo_section(d: dict) -> list[str]:
             f"Animation at {anim['stage1']['size'][0]}x{anim['stage1']['size'][1]}: stage 1 "
             f"{anim['stage1']['fps_warm']:.1f} FPS, stage 2 {anim['stage2']['fps_warm']:.1f} FPS "
             f"(the paper: 35 FPS on an RTX 3090). LPIPS {d['lpips']}."]
-    return out
+    # a note added when the JSON was copied in (e.g. the machine's load during the run)
+    return out + [f"- {note}" for note in d.get("notes", [])]
 
 
 def ablation_section(d: dict) -> list[str]:
