@@ -31,8 +31,9 @@ from gavatar_cl.train.stage2 import Stage2Config
 #: The demo's model and schedule, chosen by the measurements in the README (quality per
 #: minute on 2 cores): 256 px renders of the 512 px subject, UV 128 (10k Gaussians), a
 #: 32-channel feature tensor smoothed by 3x3 convolutions (the paper: 5x5; 3x3 trains a
-#: stage-1 iteration faster at the same test PSNR, within 0.14 dB,
-#: bench/results/demo_net_check.json) and a 6x128 MLP.
+#: stage-1 iteration in 0.76x the time, bench/results/train_ab_quiet2.json, for a test PSNR
+#: 0.04-0.16 dB lower after stage 2 and 0.14-0.27 dB after stage 1 in two runs,
+#: bench/results/demo_net_check.json and demo.json) and a 6x128 MLP.
 DEMO = dict(image_size=256, query_res=128, feat_channels=32, feat_res=128, mlp_width=128,
             mlp_depth=6, mlp_skip=4, conv_kernel=3, encoder_width=16, epochs=24,
             stage2_epochs=8)

@@ -22,6 +22,7 @@ from gavatar_cl.runs import (
     write_checkpoint,
 )
 from gavatar_cl.train.distributed import Dist, DistError, current
+from gavatar_cl.train.losses import weighted
 
 #: One iteration: (frame indices, iteration, epoch) -> (prediction [B,3,H,W], truth,
 #: {term: (weight, value)}, {phase: seconds}[, extras]); extras (optional): {"mse": the
@@ -48,6 +49,12 @@ class Optim:
     start_epoch: int = 0
     #: called after each of its steps (e.g. to project the parameters onto a constraint)
     after_step: Callable[[], None] | None = None
+
+    def step(self) -> None:
+        """One optimizer step, then ``after_step``."""
+        self.optimizer.step()
+        if self.after_step is not None:
+            self.after_step()
 
 
 def adam(groups: list[dict]) -> torch.optim.Adam:
@@ -146,7 +153,7 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
             model.train()
             t0 = time.perf_counter()
             pred, gt, terms, timings, *extras = step(idx, it, epoch)
-            loss = sum(w * v for w, v in terms.values() if w)
+            loss = weighted(terms)
             mse = extras[0].get("mse") if extras else None
             with torch.no_grad():
                 p = float((psnr(pred.detach().clamp(0, 1), gt) if mse is None
@@ -180,9 +187,7 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
                 saved = [g["lr"] for g in o.optimizer.param_groups]
                 for g in o.optimizer.param_groups:
                     g["lr"] *= ramp
-                o.optimizer.step()
-                if o.after_step is not None:
-                    o.after_step()
+                o.step()
                 for g, lr in zip(o.optimizer.param_groups, saved, strict=True):
                     g["lr"] = lr  # the scheduler's state stays as if unramped
             t3 = time.perf_counter()

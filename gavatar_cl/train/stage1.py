@@ -289,13 +289,16 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         log(distributed.describe(dist, train_cfg.batch_size))
     lpips_net = load_lpips(train_cfg.lpips_weights, None if resume else log)
 
+    def along_axis(delta, e_idx):
+        """The component of ``delta`` [B, 3] along each frame's optical axis."""
+        axis = (e_idx[..., 2, :3] if e_idx.ndim == 3 else
+                e_idx[None, 2, :3].expand(len(delta), 3)).to(delta.dtype)
+        return (delta * axis).sum(-1, keepdim=True) * axis
+
     def frame_motion(idx, e_idx):
         pose, trans = model.frame_pose(idx)
         if not train_cfg.refine_depth:  # no gradient along the axis: its depth stays
-            axis = (e_idx[..., 2, :3] if e_idx.ndim == 3 else
-                    e_idx[None, 2, :3].expand(len(idx), 3)).to(trans.dtype)
-            delta = trans - est_trans[idx]
-            trans = trans - (delta * axis).sum(-1, keepdim=True) * axis
+            trans = trans - along_axis(trans - est_trans[idx], e_idx)
         return pose, trans
 
     def photometric(idx, pose, trans, e_idx, it, epoch, decoded=None, metrics=None):
@@ -322,9 +325,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             _, terms = photometric(idx, pose, trans, e_idx, it, epoch, decoded)
             o.optimizer.zero_grad(set_to_none=True)
             weighted(add_prior(terms, idx, pose, trans)).backward()
-            o.optimizer.step()
-            if o.after_step is not None:
-                o.after_step()
+            o.step()
         o.optimizer.zero_grad(set_to_none=True)
 
     def refit(epoch):
@@ -339,9 +340,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         with torch.no_grad():
             dp, dt = r.pose - pose, r.trans - trans
             if not train_cfg.refine_depth:
-                axis = (ext[..., 2, :3] if ext.ndim == 3 else
-                        ext[None, 2, :3].expand(n, 3)).to(dt.dtype)
-                dt = dt - (dt * axis).sum(-1, keepdim=True) * axis
+                dt = dt - along_axis(dt, ext)
             model.pose_embed.weight += dp.reshape(n, -1)
             model.trans_embed.weight += dt
         if train_cfg.refine_mean_zero:
