@@ -278,7 +278,7 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("ablation_demo", lambda d: ["At the demo's budget (the exercise subject, "
                                          "refinement with its controls):", ""]
              + ablation_section(d), False),
-            ("ablation_demo2", lambda d: ["At the demo's budget with refinement's refit "
+            ("ablation_demo3", lambda d: ["At the demo's budget with refinement's refit "
                                           "(`--refit-epoch 12`, translations centred only):",
                                           ""] + ablation_section(d), False),
             ("ablation_demo2_refit40", lambda d: ["The same with 40 refit steps a frame:", ""]
