@@ -146,34 +146,38 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
 
     float16 T[TILE], Cr[TILE], Cg[TILE], Cb[TILE];
-    int16 last[TILE], live[TILE];
-    const int16 in_image = convert_int16(LANES) < ncols;
-    int rows_left = nrows;
+    int16 last[TILE];
     for (int r = 0; r < TILE; ++r) {
         T[r] = (float16)(1.f); Cr[r] = (float16)(0.f); Cg[r] = (float16)(0.f);
         Cb[r] = (float16)(0.f); last[r] = (int16)(0);
-        live[r] = r < nrows ? in_image : (int16)(0);
     }
+    /* lane r: the columns of row r not yet stopped, as bits (in a register: no store to
+     * load forwarding between splats) */
+    int16 live = (ILANES < nrows) & (int16)((1 << ncols) - 1);
 
-    for (int j = start; j < end && rows_left > 0; ++j) {
+    for (int j = start; j < end && any16(live); ++j) {
         __global const float *rec = recs + (size_t)j * REC;
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
-        int16 cols = splat_cols16(rec, x0);
+        /* the candidate columns of every row at once; then only the rows that have any */
+        int cand_bits[TILE];
+        int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & live;
+        int rows = bits16(cb != 0);
+        if (!rows) continue;
+        ST16I(cb, cand_bits);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 pos = (int16)(j - start + 1);
-        for (int r = r0; r <= r1; ++r) {
-            int16 cand = cols & live[r];
-            if (!any16(cand)) continue;
+        while (rows) {
+            int r = LOW_BIT(rows);
+            rows &= rows - 1;
+            int16 cand = lanes16(cand_bits[r]);
             float dy = my - (float)(py0 + r);
-            cand &= splat_row_lanes(rec, dy, x0);
-            if (!any16(cand)) continue;
             float16 dx, G;
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
+            /* no branch on an empty row: every update below is a select by lanes */
             int16 use = cand & (alpha > 0.0f);
-            if (!any16(use)) continue;
             float16 test_T = FWD_T_AFTER(T[r], alpha);
             int16 stop = use & (test_T < T_MIN);
             int16 blend = use & ~stop;
@@ -183,18 +187,15 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
             Cb[r] = sel16(Cb[r], FWD_ADD(Cb[r], col.z, w), blend);
             T[r] = sel16(T[r], test_T, blend);
             last[r] = seli16(last[r], pos, blend);
-            if (any16(stop)) {
-                live[r] &= ~stop;
-                if (!any16(live[r])) --rows_left;
-            }
+            live &= ~((ILANES == r) & (int16)(bits16(stop)));
         }
     }
     const int hw = H * W;
     for (int r = 0; r < nrows; ++r) {
         float t[TILE], cr[TILE], cg[TILE], cb[TILE];
         int l[TILE];
-        vstore16(T[r], 0, t); vstore16(Cr[r], 0, cr); vstore16(Cg[r], 0, cg);
-        vstore16(Cb[r], 0, cb); vstore16(last[r], 0, l);
+        ST16F(T[r], t); ST16F(Cr[r], cr); ST16F(Cg[r], cg); ST16F(Cb[r], cb);
+        ST16I(last[r], l);
         for (int c = 0; c < ncols; ++c) {
             int pix = (py0 + r) * W + x0 + c;
             image[pix] = cr[c] + t[c] * bg_r;

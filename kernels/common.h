@@ -233,6 +233,98 @@ inline int16 splat_row_lanes(__global const float *rec, float dy, int x0)
     return (LANES >= lo) & (LANES <= hi);
 }
 
+/* The lane kernels' whole-row forms. A tile row's columns as bits (bit c = column x0 + c)
+ * and the tile's sixteen rows as the lanes of one vector (lane r = row py0 + r): a splat's
+ * reach on every row is computed at once, and a walk visits only the rows that hold a
+ * candidate pixel, with no branch per row. PoCL (CLANG_BUILTINS) gets the compiler's vector
+ * sqrt/floor/ceil/convert/reduce and plain vector accesses to private arrays (its distro
+ * build calls the OpenCL builtins out of line, each vector through memory); elsewhere the
+ * OpenCL builtins. Every one is exact, so both forms give the same bits. */
+#define ILANES ((int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#define POW2_16 ((int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, \
+                         16384, 32768))
+#if CLANG_BUILTINS
+#define SQRT_LANE_(i) r.s##i = __builtin_sqrtf(x.s##i)
+inline float16 sqrt16(float16 x)   /* lane by lane: the compiler joins it into one vsqrtps */
+{
+    float16 r;
+    SQRT_LANE_(0); SQRT_LANE_(1); SQRT_LANE_(2); SQRT_LANE_(3);
+    SQRT_LANE_(4); SQRT_LANE_(5); SQRT_LANE_(6); SQRT_LANE_(7);
+    SQRT_LANE_(8); SQRT_LANE_(9); SQRT_LANE_(a); SQRT_LANE_(b);
+    SQRT_LANE_(c); SQRT_LANE_(d); SQRT_LANE_(e); SQRT_LANE_(f);
+    return r;
+}
+#define FLOOR16(x) __builtin_elementwise_floor(x)
+#define CEIL16(x) __builtin_elementwise_ceil(x)
+#define TO_INT16(x) __builtin_convertvector((x), int16)
+#define OR16(m) __builtin_reduce_or(m)
+#define LOW_BIT(b) __builtin_ctz(b)
+typedef float f16_u __attribute__((ext_vector_type(16), aligned(4)));
+typedef float f8_u __attribute__((ext_vector_type(8), aligned(4)));
+typedef int i16_u __attribute__((ext_vector_type(16), aligned(4)));
+#define LD16F(p) (*(const f16_u *)(p))
+#define LD16I(p) (*(const i16_u *)(p))
+#define ST16F(v, p) (*(f16_u *)(p) = (v))
+#define ST16I(v, p) (*(i16_u *)(p) = (v))
+#define ST8F(v, p) (*(f8_u *)(p) = (v))
+#else
+#define sqrt16(x) sqrt(x)
+#define FLOOR16(x) floor(x)
+#define CEIL16(x) ceil(x)
+#define TO_INT16(x) convert_int16(x)
+inline int OR16(int16 m)
+{
+    int8 a = m.lo | m.hi;
+    int4 b = a.lo | a.hi;
+    int2 c = b.lo | b.hi;
+    return c.x | c.y;
+}
+#define LOW_BIT(b) (31 - (int)clz((uint)(b) & -(uint)(b)))
+#define LD16F(p) vload16(0, p)
+#define LD16I(p) vload16(0, p)
+#define ST16F(v, p) vstore16((v), 0, p)
+#define ST16I(v, p) vstore16((v), 0, p)
+#define ST8F(v, p) vstore8((v), 0, p)
+#endif
+
+/* lane mask (lanes -1 / 0) <-> bits (bit c = lane c); AVX-512's one-instruction form where
+ * the compiler targets it */
+#if CLANG_BUILTINS && defined(__AVX512DQ__)
+inline int bits16(int16 m) { return (int)(ushort)__builtin_ia32_cvtd2mask512(m); }
+#else
+inline int bits16(int16 m) { return OR16(m & POW2_16); }
+#endif
+inline int16 lanes16(int bits) { return ((int16)(bits) & POW2_16) != 0; }
+
+/* splat_row_lanes for all sixteen rows py0 .. py0 + 15 at once, as bits: lane r holds the
+ * columns the splat may reach on row py0 + r (the same arithmetic, lane by lane, as
+ * splat_row_lanes, so the same columns; and'ed with splat_cols16's), 0 for rows outside
+ * [r0, r1]. (float)py0 + r is (float)(py0 + r): both exact. */
+INLINE int16 splat_row_bits16(__global const float *rec, int x0, int py0, int r0, int r1)
+{
+    const int cols = bits16(splat_cols16(rec, x0));
+    const int16 rows = (ILANES >= r0) & (ILANES <= r1) & (int16)(cols);
+    float inva = rec[R_INVA];
+    if (inva == 0.0f) return rows;
+    float16 dy = rec[R_MY] - ((float)py0 + LANES);
+    float16 disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
+    float16 hw = sqrt16(disc) * inva;
+    float16 cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;
+    float16 lo = FLOOR16(cx - hw) - 1.0f, hi = CEIL16(cx + hw) + 1.0f;
+    int16 nan = (lo != lo) | (hi != hi);       /* NaN bounds: every column, as the scalar */
+    /* column c is in [lo, hi] iff it is in [clamp(lo, 0, 16), clamp(hi, -1, 15)] (NaN
+     * bounds made 0 first: the conversion is then defined) */
+    lo = sel16(lo, (float16)(0.0f), (lo < 0.0f) | nan);
+    lo = sel16(lo, (float16)(16.0f), lo > 16.0f);
+    hi = sel16(hi, (float16)(-1.0f), (hi < -1.0f) | nan);
+    hi = sel16(hi, (float16)(15.0f), hi > 15.0f);
+    int16 il = TO_INT16(lo), ih = TO_INT16(hi);
+    int16 span = (((int16)(1) << (ih + 1)) - ((int16)(1) << il)) & (il <= ih);
+    span = seli16(span, (int16)(0xffff), nan);
+    span &= ~(disc < 0.0f);                    /* checked first in splat_row_lanes */
+    return span & rows;
+}
+
 /* exp over 16 lanes, inline (Cephes' expf: Cody-Waite reduction by ln 2, a degree-6
  * polynomial, scaling by 2^n through the exponent bits; about 1 ulp). The library exp is an
  * out-of-line call on some CPU runtimes, and a call makes every live vector register be
