@@ -259,9 +259,11 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
     float16 T[TILE], dr[TILE], dg[TILE], db[TILE], accd[TILE], tb[TILE];
     int16 last[TILE];
     int tile_last = 0;
+    int row_last[TILE];                   /* per row, the largest n_contrib */
     for (int r = 0; r < TILE; ++r) {
         float t[TILE], a[TILE], b[TILE], c3[TILE], e[TILE];
         int l[TILE];
+        row_last[r] = 0;
         for (int c = 0; c < TILE; ++c) {
             int pix = (py0 + r) * W + x0 + c;
             int ok = r < nrows && c < ncols;
@@ -271,13 +273,15 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             b[c] = ok ? dimage[hw + pix] : 0.f;
             c3[c] = ok ? dimage[2 * hw + pix] : 0.f;
             e[c] = ok ? dfinal_T[pix] : 0.f;
-            tile_last = imax(tile_last, l[c]);
+            row_last[r] = imax(row_last[r], l[c]);
         }
-        T[r] = vload16(0, t); last[r] = vload16(0, l);
-        dr[r] = vload16(0, a); dg[r] = vload16(0, b); db[r] = vload16(0, c3);
-        tb[r] = BWD_TB(T[r], bg_r, bg_g, bg_b, dr[r], dg[r], db[r], vload16(0, e));
+        tile_last = imax(tile_last, row_last[r]);
+        T[r] = LD16F(t); last[r] = LD16I(l);
+        dr[r] = LD16F(a); dg[r] = LD16F(b); db[r] = LD16F(c3);
+        tb[r] = BWD_TB(T[r], bg_r, bg_g, bg_b, dr[r], dg[r], db[r], LD16F(e));
         accd[r] = (float16)(0.f);
     }
+    const int16 rows_last = LD16I(row_last);
     zero_tail(grads, slots, start, tile_last, end, 0, 1);
 
     for (int k = tile_last - 1; k >= 0; --k) {
@@ -288,20 +292,28 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
             store_zero(slot);
             continue;
         }
-        int16 cols = splat_cols16(rec, x0);
+        const int16 kv = (int16)(k);
+        /* the candidate columns of every row at once, the rows with a pixel whose last
+         * contributor lies past k; then only those rows, in order */
+        int cand_bits[TILE];
+        int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & (kv < rows_last);
+        int rows = bits16(cb != 0);
+        if (!rows) {
+            store_zero(slot);
+            continue;
+        }
+        ST16I(cb, cand_bits);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
-        const int16 kv = (int16)(k);
         float16 g[NM];                               /* lane-wise partial sums, GM_* */
         for (int q = 0; q < NM; ++q) g[q] = (float16)(0.f);
         int touched = 0;
-        for (int r = r0; r <= r1; ++r) {
-            int16 cand = cols & (kv < last[r]);
-            if (!any16(cand)) continue;
+        while (rows) {
+            int r = LOW_BIT(rows);                   /* ascending: the sums' order */
+            rows &= rows - 1;
+            int16 cand = lanes16(cand_bits[r]) & (kv < last[r]);
             float dy = my - (float)(py0 + r);
-            cand &= splat_row_lanes(rec, dy, x0);
-            if (!any16(cand)) continue;
             float16 dx, G;
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
             alpha = sel16((float16)(0.f), alpha, cand);
@@ -326,7 +338,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         float s[NM];
 #if NM == 9 && GM_H == 0
         s[GM_H] = hsum16(g[GM_H]);
-        vstore8(hsum16x8(g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8]), 0, s + 1);
+        ST8F(hsum16x8(g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8]), s + 1);
 #else
         for (int q = 0; q < NM; ++q) s[q] = hsum16(g[q]);
 #endif
