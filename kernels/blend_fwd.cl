@@ -130,10 +130,34 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
         }
 }
 
+/* One blend step over 16 lanes of pixel state (the lanes of a row, or of two half rows):
+ * alpha per lane (0 where skipped), cand the lanes the splat may reach. Returns the lanes
+ * that stopped, as bits. Every update is a select by lanes: no branch. */
+INLINE int blend_lanes(float16 *T, float16 *Cr, float16 *Cg, float16 *Cb, int16 *last,
+                       float16 alpha, int16 cand, float3 col, int16 pos)
+{
+    int16 use = cand & (alpha > 0.0f);
+    float16 test_T = FWD_T_AFTER(*T, alpha);
+    int16 stop = use & (test_T < T_MIN);
+    int16 blend = use & ~stop;
+    float16 w = FWD_WEIGHT(*T, alpha);
+    *Cr = sel16(*Cr, FWD_ADD(*Cr, col.x, w), blend);
+    *Cg = sel16(*Cg, FWD_ADD(*Cg, col.y, w), blend);
+    *Cb = sel16(*Cb, FWD_ADD(*Cb, col.z, w), blend);
+    *T = sel16(*T, test_T, blend);
+    *last = seli16(*last, pos, blend);
+    return bits16(stop);
+}
+
 /* blend_fwd_vec  global (1, num_tiles), local (1, 1): the CPU form. One work-item per tile;
  * each of its rows is a float16 (lane = column), so every (splat, row) pair is a handful of
- * 16-wide vector operations instead of a scalar loop over columns. Same rules, inputs and
- * outputs as blend_fwd. */
+ * 16-wide vector operations instead of a scalar loop over columns. A splat's candidate
+ * columns on all sixteen rows come at once as bits (common.h: splat_row_bits16), and the
+ * walk visits only the rows that have any. Two rows whose candidates each fit in eight
+ * consecutive columns share one float16 (lanes 0-7: the first row's window, 8-15: the
+ * second's): the avatar's ~8-pixel splats fill a row's lanes about half. Every lane's
+ * arithmetic is the same whichever layout carries it, so the bits are. Same rules, inputs
+ * and outputs as blend_fwd. */
 __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
                             __global const float *recs,
                             __global const int *ranges, const float bg_r, const float bg_g,
@@ -145,15 +169,16 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
     tile_block(tile, 0, TILE, grid_x, W, H, &x0, &py0, &ncols, &nrows);
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
 
-    float16 T[TILE], Cr[TILE], Cg[TILE], Cb[TILE];
-    int16 last[TILE];
-    for (int r = 0; r < TILE; ++r) {
-        T[r] = (float16)(1.f); Cr[r] = (float16)(0.f); Cg[r] = (float16)(0.f);
-        Cb[r] = (float16)(0.f); last[r] = (int16)(0);
+    /* the tile's state, row r at [TILE r, TILE r + TILE): whole rows and half windows */
+    float T[TILE * TILE], Cr[TILE * TILE], Cg[TILE * TILE], Cb[TILE * TILE];
+    int last[TILE * TILE];
+    for (int p = 0; p < TILE * TILE; ++p) {
+        T[p] = 1.f; Cr[p] = 0.f; Cg[p] = 0.f; Cb[p] = 0.f; last[p] = 0;
     }
     /* lane r: the columns of row r not yet stopped, as bits (in a register: no store to
      * load forwarding between splats) */
     int16 live = (ILANES < nrows) & (int16)((1 << ncols) - 1);
+    const float16 win = (float16)(LANES.lo, LANES.lo);    /* 0..7, 0..7 */
 
     for (int j = start; j < end && any16(live); ++j) {
         __global const float *rec = recs + (size_t)j * REC;
@@ -169,40 +194,70 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 pos = (int16)(j - start + 1);
-        while (rows) {
-            int r = LOW_BIT(rows);
-            rows &= rows - 1;
-            int16 cand = lanes16(cand_bits[r]);
+        const float mx0 = mx - (float)x0;
+        int pend = -1, ps = 0;                   /* a narrow row waiting for a partner */
+        while (rows || pend >= 0) {
+            int r, bits = 0;
+            if (rows) {
+                r = LOW_BIT(rows);
+                rows &= rows - 1;
+                bits = cand_bits[r];
+                int s = imin(LOW_BIT(bits), 8);
+                if ((bits >> s) < 256) {         /* fits in columns s .. s + 7 */
+                    if (pend < 0) { pend = r; ps = s; continue; }
+                    /* the pair: lanes 0-7 row pend from column ps, 8-15 row r from s */
+                    const int pa = TILE * pend + ps, pb = TILE * r + s;
+                    float16 dx = mx0 - (win + (float16)((float8)((float)ps),
+                                                        (float8)((float)s)));
+                    float16 dy = (float16)((float8)(my - (float)(py0 + pend)),
+                                           (float8)(my - (float)(py0 + r)));
+                    float16 G;
+                    float16 alpha = splat_alpha16v(con, o, dx, dy, &G);
+                    int16 cand = lanes16(((cand_bits[pend] >> ps) & 255) | ((bits >> s) << 8));
+                    float16 t = (float16)(LD8F(T + pa), LD8F(T + pb));
+                    float16 cr = (float16)(LD8F(Cr + pa), LD8F(Cr + pb));
+                    float16 cg = (float16)(LD8F(Cg + pa), LD8F(Cg + pb));
+                    float16 cbl = (float16)(LD8F(Cb + pa), LD8F(Cb + pb));
+                    int16 l = (int16)(LD8I(last + pa), LD8I(last + pb));
+                    int stop = blend_lanes(&t, &cr, &cg, &cbl, &l, alpha, cand, col, pos);
+                    ST8F(t.lo, T + pa); ST8F(t.hi, T + pb);
+                    ST8F(cr.lo, Cr + pa); ST8F(cr.hi, Cr + pb);
+                    ST8F(cg.lo, Cg + pa); ST8F(cg.hi, Cg + pb);
+                    ST8F(cbl.lo, Cb + pa); ST8F(cbl.hi, Cb + pb);
+                    ST8I(l.lo, last + pa); ST8I(l.hi, last + pb);
+                    live &= ~(((ILANES == pend) & (int16)((stop & 255) << ps))
+                              | ((ILANES == r) & (int16)((stop >> 8) << s)));
+                    pend = -1;
+                    continue;
+                }
+            } else {                             /* the last narrow row, alone */
+                r = pend;
+                bits = cand_bits[r];
+                pend = -1;
+            }
+            /* a whole row */
+            const int pr = TILE * r;
             float dy = my - (float)(py0 + r);
             float16 dx, G;
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
-            /* no branch on an empty row: every update below is a select by lanes */
-            int16 use = cand & (alpha > 0.0f);
-            float16 test_T = FWD_T_AFTER(T[r], alpha);
-            int16 stop = use & (test_T < T_MIN);
-            int16 blend = use & ~stop;
-            float16 w = FWD_WEIGHT(T[r], alpha);
-            Cr[r] = sel16(Cr[r], FWD_ADD(Cr[r], col.x, w), blend);
-            Cg[r] = sel16(Cg[r], FWD_ADD(Cg[r], col.y, w), blend);
-            Cb[r] = sel16(Cb[r], FWD_ADD(Cb[r], col.z, w), blend);
-            T[r] = sel16(T[r], test_T, blend);
-            last[r] = seli16(last[r], pos, blend);
-            live &= ~((ILANES == r) & (int16)(bits16(stop)));
+            float16 t = LD16F(T + pr), cr = LD16F(Cr + pr), cg = LD16F(Cg + pr);
+            float16 cbl = LD16F(Cb + pr);
+            int16 l = LD16I(last + pr);
+            int stop = blend_lanes(&t, &cr, &cg, &cbl, &l, alpha, lanes16(bits), col, pos);
+            ST16F(t, T + pr); ST16F(cr, Cr + pr); ST16F(cg, Cg + pr); ST16F(cbl, Cb + pr);
+            ST16I(l, last + pr);
+            live &= ~((ILANES == r) & (int16)(stop));
         }
     }
     const int hw = H * W;
-    for (int r = 0; r < nrows; ++r) {
-        float t[TILE], cr[TILE], cg[TILE], cb[TILE];
-        int l[TILE];
-        ST16F(T[r], t); ST16F(Cr[r], cr); ST16F(Cg[r], cg); ST16F(Cb[r], cb);
-        ST16I(last[r], l);
+    for (int r = 0; r < nrows; ++r)
         for (int c = 0; c < ncols; ++c) {
+            int p = TILE * r + c;
             int pix = (py0 + r) * W + x0 + c;
-            image[pix] = cr[c] + t[c] * bg_r;
-            image[hw + pix] = cg[c] + t[c] * bg_g;
-            image[2 * hw + pix] = cb[c] + t[c] * bg_b;
-            final_T[pix] = t[c];
-            n_contrib[pix] = l[c];
+            image[pix] = Cr[p] + T[p] * bg_r;
+            image[hw + pix] = Cg[p] + T[p] * bg_g;
+            image[2 * hw + pix] = Cb[p] + T[p] * bg_b;
+            final_T[pix] = T[p];
+            n_contrib[pix] = last[p];
         }
-    }
 }

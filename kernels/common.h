@@ -267,6 +267,10 @@ typedef int i16_u __attribute__((ext_vector_type(16), aligned(4)));
 #define ST16F(v, p) (*(f16_u *)(p) = (v))
 #define ST16I(v, p) (*(i16_u *)(p) = (v))
 #define ST8F(v, p) (*(f8_u *)(p) = (v))
+#define LD8F(p) (*(const f8_u *)(p))
+typedef int i8_u __attribute__((ext_vector_type(8), aligned(4)));
+#define LD8I(p) (*(const i8_u *)(p))
+#define ST8I(v, p) (*(i8_u *)(p) = (v))
 #else
 #define sqrt16(x) sqrt(x)
 #define FLOOR16(x) floor(x)
@@ -285,6 +289,9 @@ inline int OR16(int16 m)
 #define ST16F(v, p) vstore16((v), 0, p)
 #define ST16I(v, p) vstore16((v), 0, p)
 #define ST8F(v, p) vstore8((v), 0, p)
+#define LD8F(p) vload8(0, p)
+#define LD8I(p) vload8(0, p)
+#define ST8I(v, p) vstore8((v), 0, p)
 #endif
 
 /* lane mask (lanes -1 / 0) <-> bits (bit c = lane c); AVX-512's one-instruction form where
@@ -356,6 +363,17 @@ inline float16 splat_alpha16(float3 con, float opacity, float mx, int x0, float 
 {
     *dx = (mx - (float)x0) - LANES;
     float16 power = -0.5f * (con.x * *dx * *dx + con.z * dy * dy) - con.y * *dx * dy;
+    *g = exp16(power);
+    float16 alpha = opacity * *g;
+    alpha = sel16(alpha, (float16)(ALPHA_MAX), alpha > ALPHA_MAX);
+    return sel16(alpha, (float16)(0.0f), (power > 0.0f) | (alpha < ALPHA_MIN));
+}
+
+/* splat_alpha16 over lanes of any rows and columns: (dx, dy) per lane, the same operations
+ * lane by lane (so the same bits as splat_alpha16 for the same pixel). */
+inline float16 splat_alpha16v(float3 con, float opacity, float16 dx, float16 dy, float16 *g)
+{
+    float16 power = -0.5f * (con.x * dx * dx + con.z * dy * dy) - con.y * dx * dy;
     *g = exp16(power);
     float16 alpha = opacity * *g;
     alpha = sel16(alpha, (float16)(ALPHA_MAX), alpha > ALPHA_MAX);
