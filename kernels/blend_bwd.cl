@@ -256,32 +256,32 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
     const int start = ranges[2 * tile], end = ranges[2 * tile + 1];
     const int hw = H * W;
 
-    float16 T[TILE], dr[TILE], dg[TILE], db[TILE], accd[TILE], tb[TILE];
-    int16 last[TILE];
+    /* the tile's state, row r at [TILE r, TILE r + TILE): whole rows and half windows */
+    float T[TILE * TILE], dr[TILE * TILE], dg[TILE * TILE], db[TILE * TILE];
+    float accd[TILE * TILE], tb[TILE * TILE];
+    int last[TILE * TILE];
     int tile_last = 0;
     int row_last[TILE];                   /* per row, the largest n_contrib */
     for (int r = 0; r < TILE; ++r) {
-        float t[TILE], a[TILE], b[TILE], c3[TILE], e[TILE];
-        int l[TILE];
         row_last[r] = 0;
         for (int c = 0; c < TILE; ++c) {
+            int p = TILE * r + c;
             int pix = (py0 + r) * W + x0 + c;
             int ok = r < nrows && c < ncols;
-            t[c] = ok ? final_T[pix] : 1.f;
-            l[c] = ok ? n_contrib[pix] : 0;
-            a[c] = ok ? dimage[pix] : 0.f;
-            b[c] = ok ? dimage[hw + pix] : 0.f;
-            c3[c] = ok ? dimage[2 * hw + pix] : 0.f;
-            e[c] = ok ? dfinal_T[pix] : 0.f;
-            row_last[r] = imax(row_last[r], l[c]);
+            T[p] = ok ? final_T[pix] : 1.f;
+            last[p] = ok ? n_contrib[pix] : 0;
+            dr[p] = ok ? dimage[pix] : 0.f;
+            dg[p] = ok ? dimage[hw + pix] : 0.f;
+            db[p] = ok ? dimage[2 * hw + pix] : 0.f;
+            tb[p] = BWD_TB(T[p], bg_r, bg_g, bg_b, dr[p], dg[p], db[p],
+                           ok ? dfinal_T[pix] : 0.f);
+            accd[p] = 0.f;
+            row_last[r] = imax(row_last[r], last[p]);
         }
         tile_last = imax(tile_last, row_last[r]);
-        T[r] = LD16F(t); last[r] = LD16I(l);
-        dr[r] = LD16F(a); dg[r] = LD16F(b); db[r] = LD16F(c3);
-        tb[r] = BWD_TB(T[r], bg_r, bg_g, bg_b, dr[r], dg[r], db[r], LD16F(e));
-        accd[r] = (float16)(0.f);
     }
     const int16 rows_last = LD16I(row_last);
+    const float16 win = (float16)(LANES.lo, LANES.lo);    /* 0..7, 0..7 */
     zero_tail(grads, slots, start, tile_last, end, 0, 1);
 
     for (int k = tile_last - 1; k >= 0; --k) {
@@ -306,30 +306,103 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
+        const float mx0 = mx - (float)x0;
         float16 g[NM];                               /* lane-wise partial sums, GM_* */
+        #pragma unroll
         for (int q = 0; q < NM; ++q) g[q] = (float16)(0.f);
         int touched = 0;
-        while (rows) {
-            int r = LOW_BIT(rows);                   /* ascending: the sums' order */
-            rows &= rows - 1;
-            int16 cand = lanes16(cand_bits[r]) & (kv < last[r]);
+        /* rows in ascending order (the sums' order); a row's candidates: its reach and the
+         * pixels whose last contributor lies past k */
+        int r = LOW_BIT(rows);
+        rows &= rows - 1;
+        int bits = cand_bits[r] & bits16(kv < LD16I(last + TILE * r));
+        while (r >= 0) {
+            int rn = -1, bn = 0;                     /* the next row */
+            if (rows) {
+                rn = LOW_BIT(rows);
+                rows &= rows - 1;
+                bn = cand_bits[rn] & bits16(kv < LD16I(last + TILE * rn));
+            }
+            if (!bits) { r = rn; bits = bn; continue; }
+            const int s = imin(LOW_BIT(bits), 8);
+            const int sn = bn ? imin(LOW_BIT(bn), 8) : 0;
+            if ((bits >> s) < 256 && bn && (bn >> sn) < 256) {
+                /* two consecutive rows whose candidates fit in eight columns each: lanes
+                 * 0-7 row r from column s, 8-15 row rn from sn. Lanes alpha = 0 leave
+                 * every state and sum as it was (see the header), so this is the two
+                 * rows' steps, one after the other, lane by lane. */
+                const int pa = TILE * r + s, pb = TILE * rn + sn;
+                float16 dx = mx0 - (win + (float16)((float8)((float)s), (float8)((float)sn)));
+                float dya = my - (float)(py0 + r), dyb = my - (float)(py0 + rn);
+                float16 dy = (float16)((float8)(dya), (float8)(dyb));
+                float16 G;
+                float16 alpha = splat_alpha16v(con, o, dx, dy, &G);
+                int16 cand = lanes16(((bits >> s) & 255) | (((bn >> sn) & 255) << 8));
+                alpha = sel16((float16)(0.f), alpha, cand);
+                int16 use = alpha > 0.0f;
+                if (any16(use)) {
+                    touched = 1;
+                    float16 t = (float16)(LD8F(T + pa), LD8F(T + pb));
+                    float16 ac = (float16)(LD8F(accd + pa), LD8F(accd + pb));
+                    float16 vr = (float16)(LD8F(dr + pa), LD8F(dr + pb));
+                    float16 vg = (float16)(LD8F(dg + pa), LD8F(dg + pb));
+                    float16 vb = (float16)(LD8F(db + pa), LD8F(db + pb));
+                    float16 vt = (float16)(LD8F(tb + pa), LD8F(tb + pb));
+                    float16 inv = BWD_RECIP_1MA(alpha);
+                    t = t * inv;
+                    float16 h[NM];                   /* this pair's terms */
+                    #pragma unroll
+                    for (int q = 0; q < NM; ++q) h[q] = (float16)(0.f);
+                    BWD_ADD_COLOR_GRAD(h, FWD_WEIGHT(t, alpha), vr, vg, vb);
+                    float16 dd = BWD_COL_DOT(col, vr, vg, vb);
+                    float16 dL_da = BWD_DL_DALPHA(dd, ac, t, vt * inv);
+                    ac = BWD_BEHIND(ac, alpha, dd);
+#if EXACT_ALPHA_GRAD
+                    use &= ~BWD_CAPPED(o, G);
+#endif
+                    BWD_ADD_MOMENTS(float16, h, sel16((float16)(0.f), G * dL_da, use), dx, dy);
+                    ST8F(t.lo, T + pa); ST8F(t.hi, T + pb);
+                    ST8F(ac.lo, accd + pa); ST8F(ac.hi, accd + pb);
+                    /* row r's terms to columns s.., then row rn's to sn.. */
+                    const int16 ia = ILANES - s, ib = ILANES - sn + 8;
+                    const int16 ma = (ia >= 0) & (ia < 8), mb = (ib >= 8) & (ib < 16);
+                    #pragma unroll
+                    for (int q = 0; q < NM; ++q) {
+                        g[q] += sel16((float16)(0.f), PERMUTE16(h[q], ia), ma);
+                        g[q] += sel16((float16)(0.f), PERMUTE16(h[q], ib), mb);
+                    }
+                }
+                if (!rows) break;
+                r = LOW_BIT(rows);
+                rows &= rows - 1;
+                bits = cand_bits[r] & bits16(kv < LD16I(last + TILE * r));
+                continue;
+            }
+            /* a whole row */
+            const int pr = TILE * r;
             float dy = my - (float)(py0 + r);
             float16 dx, G;
             float16 alpha = splat_alpha16(con, o, mx, x0, dy, &dx, &G);
-            alpha = sel16((float16)(0.f), alpha, cand);
+            alpha = sel16((float16)(0.f), alpha, lanes16(bits));
             int16 use = alpha > 0.0f;
-            if (!any16(use)) continue;
-            touched = 1;
-            float16 inv = BWD_RECIP_1MA(alpha);      /* one division serves both uses */
-            T[r] = T[r] * inv;
-            BWD_ADD_COLOR_GRAD(g, FWD_WEIGHT(T[r], alpha), dr[r], dg[r], db[r]);
-            float16 dd = BWD_COL_DOT(col, dr[r], dg[r], db[r]);
-            float16 dL_da = BWD_DL_DALPHA(dd, accd[r], T[r], tb[r] * inv);
-            accd[r] = BWD_BEHIND(accd[r], alpha, dd);
+            if (any16(use)) {
+                touched = 1;
+                float16 vr = LD16F(dr + pr), vg = LD16F(dg + pr), vb = LD16F(db + pr);
+                float16 ac = LD16F(accd + pr);
+                float16 inv = BWD_RECIP_1MA(alpha);  /* one division serves both uses */
+                float16 t = LD16F(T + pr) * inv;
+                ST16F(t, T + pr);
+                BWD_ADD_COLOR_GRAD(g, FWD_WEIGHT(t, alpha), vr, vg, vb);
+                float16 dd = BWD_COL_DOT(col, vr, vg, vb);
+                float16 dL_da = BWD_DL_DALPHA(dd, ac, t, LD16F(tb + pr) * inv);
+                ST16F(BWD_BEHIND(ac, alpha, dd), accd + pr);
 #if EXACT_ALPHA_GRAD
-            use &= ~BWD_CAPPED(o, G);   /* capped: alpha does not move */
+                use &= ~BWD_CAPPED(o, G);   /* capped: alpha does not move */
 #endif
-            BWD_ADD_MOMENTS(float16, g, sel16((float16)(0.f), G * dL_da, use), dx, dy);
+                BWD_ADD_MOMENTS(float16, g, sel16((float16)(0.f), G * dL_da, use), dx, dy);
+            }
+            r = rn;
+            bits = bn;
         }
         if (!touched) {
             store_zero(slot);

@@ -294,6 +294,14 @@ inline int OR16(int16 m)
 #define ST8I(v, p) vstore8((v), 0, p)
 #endif
 
+/* v's lanes picked by idx (lanes 0..15): AVX-512's one-instruction permute where the
+ * compiler targets it, else OpenCL's shuffle */
+#if CLANG_BUILTINS && defined(__AVX512F__)
+#define PERMUTE16(v, idx) __builtin_ia32_permvarsf512((v), (idx))
+#else
+#define PERMUTE16(v, idx) shuffle((v), as_uint16(idx) & 15u)
+#endif
+
 /* lane mask (lanes -1 / 0) <-> bits (bit c = lane c); AVX-512's one-instruction form where
  * the compiler targets it */
 #if CLANG_BUILTINS && defined(__AVX512DQ__)
