@@ -31,14 +31,24 @@
  * Every pair before a pixel's last contributor (n_contrib) inside the splat's reach is
  * visited, the same pairs as the forward (which also visits the pair that stops a pixel).
  *
- * What limits it now (PoCL on this CPU, avatar scene of bench/fps.py, where blend_bwd_vec
- * takes 1.2-1.3x blend_fwd_vec's kernel time, 1.7-1.9x before): arithmetic on the float16
- * rows, about 75 vector operations per (splat, row) against the forward's ~50 --
- * exp16 (~20) as in the forward, plus one division; half of each row's lanes are
- * idle for the avatar's ~8-pixel splats, as in the forward. Then the per-splat tail: the
- * lane reduction and the slot write (a scattered 36-byte store per intersection) and
- * reduce_slots' gather of each Gaussian's slots. On GPUs (ROWS = 1) the local-memory
- * partials (TILE x NITEMS x NM floats) and the two barriers per batch of TILE splats.
+ * The lane kernel takes a splat's candidate columns on all sixteen rows at once as bits
+ * (common.h: splat_row_bits16, cut to the rows with a pixel whose last contributor lies
+ * past the splat), visits only the rows that have any, in order, and puts two consecutive
+ * rows whose candidates fit in eight columns each into one float16; their terms go back
+ * to the column lanes of the sums (PERMUTE16), the first row's before the second's: the
+ * same additions in the same order. Lanes with alpha = 0 leave every state and sum as it
+ * was -- T times 1 / (1 - 0) = 1, accd + 0 dd, sums + 0 (a sum that starts at +0 is never
+ * -0) -- for finite dL/dimage, so a half row with no candidate costs nothing but lanes.
+ *
+ * What limits it now (PoCL on this CPU, the avatar scene of bench/peak.py): vector
+ * arithmetic per float16 of work, ~110 operations for a wide row and ~160 for a pair --
+ * the forward's alpha (exp16's ~28 dependent operations), one division (vdivps, ~10
+ * cycles' throughput), the six moments and three colour sums, and for a pair 18 permutes
+ * and 18 additions to put the terms back; then per visited splat splat_row_bits16 and
+ * the per-splat tail: the lane reduction (hsum16x8) and the slot write (a scattered
+ * 36-byte store per intersection), and reduce_slots' gather of each Gaussian's slots. On
+ * GPUs (ROWS = 1) the local-memory partials (TILE x NITEMS x NM floats) and the two
+ * barriers per batch of TILE splats.
  *
  * Variants: ROWS, EXACT_ALPHA_GRAD (1: no gradient through the 0.99 cap, like
  * gsplat; 0: graphdeco's, the cap is ignored in the backward), GRAD_GEOM (means2d, conics),
@@ -241,7 +251,8 @@ __kernel void reduce_slots(const int n, __global const int *slot_offset,
  * rows, then summed over the lanes in a fixed order (hsum16) into its slot. Lanes a splat
  * does not reach get alpha = 0, which leaves T (times 1 / (1 - 0) = 1) and accd exactly as
  * they were and adds zeros to the colour sums: one select per row instead of one per
- * state. Same inputs, outputs and variants as blend_bwd (ROWS does not apply). */
+ * state. Rows and row pairs as the header says. Same inputs, outputs and variants as
+ * blend_bwd (ROWS does not apply). */
 __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
                             __global const float *recs,
                             __global const int *ranges, const float bg_r, const float bg_g,

@@ -19,6 +19,17 @@
  *
  * blend_fwd and blend_fwd_vec differ only in layout (pixels by branches, or rows as lane
  * masks): the per-pair arithmetic of both is blend_math.h's.
+ *
+ * What limits blend_fwd_vec (PoCL on this CPU, the avatar scene of bench/peak.py: 224k
+ * splat-tile visits, 680k (splat, row) pairs with a candidate pixel, 91% of them within
+ * eight columns): vector arithmetic, with no out-of-line call and no branch per row left.
+ * Per visited splat ~60 operations of splat_row_bits16 (one vector sqrt, floor, ceil, the
+ * bit masks) and the row loop; per float16 of work (one wide row or two half rows) ~70:
+ * exp16's ~28 dependent operations (no fma: contraction is off, so both passes round
+ * alike), the power and the blend's selects, and for a pair the ten half-row loads and
+ * stores. Half of each half-row's lanes are still idle for the avatar's ~4-column
+ * candidates. Around it pack_splats and gather_recs (a 64-byte record per Gaussian and
+ * per intersection): about a fifth of the group's time.
  */
 #include "common.h"
 #include "blend_math.h"
