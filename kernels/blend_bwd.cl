@@ -306,14 +306,14 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
         const int16 kv = (int16)(k);
         /* the candidate columns of every row at once, the rows with a pixel whose last
          * contributor lies past k; then only those rows, in order */
-        int cand_bits[TILE];
+        ROW_BITS(cand_bits);
         int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & (kv < rows_last);
         int rows = bits16(cb != 0);
         if (!rows) {
             store_zero(slot);
             continue;
         }
-        ST16I(cb, cand_bits);
+        ROW_BITS_SET(cand_bits, cb);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
@@ -326,13 +326,13 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
          * pixels whose last contributor lies past k */
         int r = LOW_BIT(rows);
         rows &= rows - 1;
-        int bits = cand_bits[r] & bits16(kv < LD16I(last + TILE * r));
+        int bits = ROW_BITS_GET(cand_bits, r) & bits16(kv < LD16I(last + TILE * r));
         while (r >= 0) {
             int rn = -1, bn = 0;                     /* the next row */
             if (rows) {
                 rn = LOW_BIT(rows);
                 rows &= rows - 1;
-                bn = cand_bits[rn] & bits16(kv < LD16I(last + TILE * rn));
+                bn = ROW_BITS_GET(cand_bits, rn) & bits16(kv < LD16I(last + TILE * rn));
             }
             if (!bits) { r = rn; bits = bn; continue; }
             const int s = imin(LOW_BIT(bits), 8);
@@ -386,7 +386,7 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
                 if (!rows) break;
                 r = LOW_BIT(rows);
                 rows &= rows - 1;
-                bits = cand_bits[r] & bits16(kv < LD16I(last + TILE * r));
+                bits = ROW_BITS_GET(cand_bits, r) & bits16(kv < LD16I(last + TILE * r));
                 continue;
             }
             /* a whole row */

@@ -196,26 +196,26 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
         /* the candidate columns of every row at once; then only the rows that have any */
-        int cand_bits[TILE];
+        ROW_BITS(cand_bits);
         int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & live;
         int rows = bits16(cb != 0);
         if (!rows) continue;
-        ST16I(cb, cand_bits);
+        ROW_BITS_SET(cand_bits, cb);
         float mx = rec[R_MX], my = rec[R_MY], o = rec[R_O];
         float3 con = (float3)(rec[R_A], rec[R_B], rec[R_C]);
         float3 col = (float3)(rec[R_COL_R], rec[R_COL_G], rec[R_COL_B]);
         const int16 pos = (int16)(j - start + 1);
         const float mx0 = mx - (float)x0;
-        int pend = -1, ps = 0;                   /* a narrow row waiting for a partner */
+        int pend = -1, ps = 0, pbits = 0;        /* a narrow row waiting for a partner */
         while (rows || pend >= 0) {
             int r, bits = 0;
             if (rows) {
                 r = LOW_BIT(rows);
                 rows &= rows - 1;
-                bits = cand_bits[r];
+                bits = ROW_BITS_GET(cand_bits, r);
                 int s = imin(LOW_BIT(bits), 8);
                 if ((bits >> s) < 256) {         /* fits in columns s .. s + 7 */
-                    if (pend < 0) { pend = r; ps = s; continue; }
+                    if (pend < 0) { pend = r; ps = s; pbits = bits; continue; }
                     /* the pair: lanes 0-7 row pend from column ps, 8-15 row r from s */
                     const int pa = TILE * pend + ps, pb = TILE * r + s;
                     float16 dx = mx0 - (win + (float16)((float8)((float)ps),
@@ -224,7 +224,7 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
                                            (float8)(my - (float)(py0 + r)));
                     float16 G;
                     float16 alpha = splat_alpha16v(con, o, dx, dy, &G);
-                    int16 cand = lanes16(((cand_bits[pend] >> ps) & 255) | ((bits >> s) << 8));
+                    int16 cand = lanes16(((pbits >> ps) & 255) | ((bits >> s) << 8));
                     float16 t = (float16)(LD8F(T + pa), LD8F(T + pb));
                     float16 cr = (float16)(LD8F(Cr + pa), LD8F(Cr + pb));
                     float16 cg = (float16)(LD8F(Cg + pa), LD8F(Cg + pb));
@@ -243,7 +243,7 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
                 }
             } else {                             /* the last narrow row, alone */
                 r = pend;
-                bits = cand_bits[r];
+                bits = pbits;
                 pend = -1;
             }
             /* a whole row */

@@ -302,6 +302,19 @@ inline int OR16(int16 m)
 #define PERMUTE16(v, idx) shuffle((v), as_uint16(idx) & 15u)
 #endif
 
+/* A vector of per-row bits, read one row at a time: on AVX-512 a permute from the register
+ * (a store and narrow reloads would wait on store forwarding every splat), else a private
+ * array. ROW_BITS(name); ROW_BITS_SET(name, v); ROW_BITS_GET(name, r). */
+#if CLANG_BUILTINS && defined(__AVX512F__)
+#define ROW_BITS(name) int16 name
+#define ROW_BITS_SET(name, v) ((name) = (v))
+#define ROW_BITS_GET(name, r) (as_int16(__builtin_ia32_permvarsi512((name), (int16)(r))).s0)
+#else
+#define ROW_BITS(name) int name[TILE]
+#define ROW_BITS_SET(name, v) ST16I((v), (name))
+#define ROW_BITS_GET(name, r) ((name)[r])
+#endif
+
 /* lane mask (lanes -1 / 0) <-> bits (bit c = lane c); AVX-512's one-instruction form where
  * the compiler targets it */
 #if CLANG_BUILTINS && defined(__AVX512DQ__)
