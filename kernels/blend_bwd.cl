@@ -298,16 +298,15 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
     for (int k = tile_last - 1; k >= 0; --k) {
         __global const float *rec = recs + (size_t)(start + k) * REC;
         __global float *slot = grads + (size_t)slots[start + k] * NG;
-        int r0, r1;
-        if (!splat_rows(rec, py0, nrows, &r0, &r1)) {
+        if (rec[R_T] < 0.0f) {                   /* reaches no pixel (splat_rows) */
             store_zero(slot);
             continue;
         }
         const int16 kv = (int16)(k);
         /* the candidate columns of every row at once, the rows with a pixel whose last
-         * contributor lies past k; then only those rows, in order */
+         * contributor lies past k (none past the image); then only those rows, in order */
         ROW_BITS(cand_bits);
-        int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & (kv < rows_last);
+        int16 cb = splat_row_bits16(rec, x0, py0) & (kv < rows_last);
         int rows = bits16(cb != 0);
         if (!rows) {
             store_zero(slot);

@@ -193,11 +193,11 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
 
     for (int j = start; j < end && any16(live); ++j) {
         __global const float *rec = recs + (size_t)j * REC;
-        int r0, r1;
-        if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
-        /* the candidate columns of every row at once; then only the rows that have any */
+        if (rec[R_T] < 0.0f) continue;           /* reaches no pixel (splat_rows) */
+        /* the candidate columns of every row at once (live: rows inside the image); then
+         * only the rows that have any */
         ROW_BITS(cand_bits);
-        int16 cb = splat_row_bits16(rec, x0, py0, r0, r1) & live;
+        int16 cb = splat_row_bits16(rec, x0, py0) & live;
         int rows = bits16(cb != 0);
         if (!rows) continue;
         ROW_BITS_SET(cand_bits, cb);

@@ -327,11 +327,15 @@ inline int16 lanes16(int bits) { return ((int16)(bits) & POW2_16) != 0; }
 /* splat_row_lanes for all sixteen rows py0 .. py0 + 15 at once, as bits: lane r holds the
  * columns the splat may reach on row py0 + r (the same arithmetic, lane by lane, as
  * splat_row_lanes, so the same columns; and'ed with splat_cols16's), 0 for rows outside
- * [r0, r1]. (float)py0 + r is (float)(py0 + r): both exact. */
-INLINE int16 splat_row_bits16(__global const float *rec, int x0, int py0, int r0, int r1)
+ * splat_rows' span. Needs rec[R_T] >= 0 (splat_rows' first test). (float)py0 + r is
+ * (float)(py0 + r): both exact. */
+INLINE int16 splat_row_bits16(__global const float *rec, int x0, int py0)
 {
     const int cols = bits16(splat_cols16(rec, x0));
-    const int16 rows = (ILANES >= r0) & (ILANES <= r1) & (int16)(cols);
+    /* splat_rows' rows as lanes (its bounds are whole numbers or infinite, so comparing
+     * the row itself decides as its clamp does); rows past the image are the callers' */
+    const float16 y = (float)py0 + LANES;
+    const int16 rows = (y >= rec[R_YLO]) & (y <= rec[R_YHI]) & (int16)(cols);
     float inva = rec[R_INVA];
     if (inva == 0.0f) return rows;
     float16 dy = rec[R_MY] - ((float)py0 + LANES);
