@@ -39,6 +39,8 @@
  * same additions in the same order. Lanes with alpha = 0 leave every state and sum as it
  * was -- T times 1 / (1 - 0) = 1, accd + 0 dd, sums + 0 (a sum that starts at +0 is never
  * -0) -- for finite dL/dimage, so a half row with no candidate costs nothing but lanes.
+ * On the avatar scene of bench/peak.py: 249k pairs and 139k whole rows (83k of them narrow
+ * rows left without a narrow neighbour), for 638k (splat, row) pairs with a candidate.
  *
  * What limits it now (PoCL on this CPU, the avatar scene of bench/peak.py): vector
  * arithmetic per float16 of work, ~110 operations for a wide row and ~160 for a pair --
