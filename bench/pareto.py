@@ -3,6 +3,8 @@
     python bench/pareto.py --data /tmp/subj   # 9 configurations around the DEMO point
     python bench/pareto.py                    # the same on a reduced generated subject
     python bench/pareto.py --quick            # a tiny generated subject, 3 configs (tests)
+    python bench/pareto.py --data /tmp/hard --time-budget 6 --json bench/results/pareto_hard.json
+                                              # budget by need against fixed configs, 6 min each
 
 One axis at a time is varied around the DEMO point of gavatar_cl/app/demo.py (256 px renders,
 UV 128, a 32-channel feature tensor, a 6x128 MLP, isotropic Gaussians of opacity 1 -- the
@@ -24,16 +26,33 @@ PSNR) are listed in the JSON and drawn in the PNG (FPS on a log axis, the front 
 line, the DEMO point starred; a second panel: training seconds against PSNR). The budget
 is short: PSNRs are those of an early avatar, comparable with each other (same data, seed
 and schedule), not with a fully trained one.
+
+With ``--time-budget MIN`` the table asks what ``gavatar train --time-budget MIN`` buys:
+a ``budget`` row is added, the render size and UV resolution that
+gavatar_cl.app.train.budget_configs plans for the subject and MIN (the plan is stored),
+and every row, budget included, trains stage 1 for the same wall time, MIN minutes,
+instead of the same iterations: its epochs are what MIN holds at its own measured
+iteration time (the median of a short probe of the same training), so its learning-rate
+schedule runs to the end, and a wall-clock cap stops it at MIN if the estimate was short.
+A cheap configuration so gets more iterations, a costly one fewer, as a user with MIN
+minutes would. The scale warm-up is TrainConfig's default (what ``gavatar train`` uses);
+motion refinement and LPIPS stay off. Scores are taken at the subject's native size (the
+renders enlarged bilinearly to it, so a 256 px avatar is judged on the 512 px truth
+like a 512 px one), over the whole frame and over the subject's box, on test (the
+stored, for the hard subject estimated, poses) and novel_pose (the true poses).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
+import tables
 import torch
 from avatars import CACHE, animation_setup, cached_subject
 from common import BenchParser, command, environment, median, print_environment, write_json
@@ -41,12 +60,14 @@ from tables import PARETO
 
 from gavatar_cl.app.demo import DEMO, QUICK
 from gavatar_cl.app.evaluate import evaluate_run
+from gavatar_cl.app.train import budget_configs
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.data import io, load_subject
 from gavatar_cl.data.synth import SynthConfig
 from gavatar_cl.runs import history_path, read_config
 from gavatar_cl.train.loop import milestones
 from gavatar_cl.train.stage1 import TrainConfig, train_stage1
+from gavatar_cl.train.stage2 import Stage2Config
 
 MOTION = "walk"
 MODEL_KEYS = ("query_res", "feat_channels", "feat_res", "mlp_width", "mlp_depth", "mlp_skip")
@@ -76,6 +97,11 @@ QUICK_CONFIGS = [
     ("uv32", "query_res", {"query_res": 32}),
     ("aniso", "kernel", {"anisotropic": True}),
 ]
+#: --time-budget: the configs compared with the plan's by default (the plan's row is "budget").
+BUDGET_CONFIGS = ("demo", "img512", "uv256")
+QUICK_BUDGET_CONFIGS = ("demo", "img32")
+#: --quick --time-budget's extra point: renders smaller than the subject, to be enlarged.
+QUICK_EXTRA = [("img32", "image_size", {"image_size": 32})]
 #: The reduced subject made when no --data is given (512 px: the largest render size).
 SUBJECT = dict(size=512, n_train=24, n_test=4, n_novel_pose=4, n_novel_view=0, supersample=1,
                texture_size=1024)
@@ -97,16 +123,64 @@ def subject(quick: bool, cache: Path = CACHE) -> Path:
                           "pareto_subject")
 
 
-def train(data: Path, run: Path, c: dict, args) -> dict:
-    """Stage 1 of the DEMO schedule, stopped after ``args.iters`` iterations."""
+def model_config(c: dict) -> AvatarConfig:
+    """The AvatarConfig of a configuration (motion refinement off)."""
+    return AvatarConfig(**{k: c[k] for k in MODEL_KEYS}, anisotropic=c["anisotropic"],
+                        learn_opacity=c["learn_opacity"], motion_refinement=False)
+
+
+def budget_train_config(args) -> TrainConfig:
+    """--time-budget's TrainConfig (epochs and size are set per configuration)."""
+    return TrainConfig(epochs=DEMO["epochs"], image_size=DEMO["image_size"],
+                       backend=args.backend, ckpt_every=0, seed=0)
+
+
+def plan(data: Path, base: dict, args) -> tuple[dict, dict]:
+    """(the budget row's configuration, the plan's record): the render size and UV
+    resolution budget_configs (``gavatar train --time-budget``) plans for ``data``."""
+    tc, mc, _, b = budget_configs(data, args.time_budget, budget_train_config(args),
+                                  model_config(base), Stage2Config(),
+                                  log=lambda m: print(f"    {m}", flush=True))
+    return {**base, "image_size": tc.image_size, "query_res": mc.query_res}, b.to_json()
+
+
+#: --time-budget: iterations of the probe that times a configuration's training.
+PROBE_ITERS = 24
+
+
+def epochs_within(data: Path, n_frames: int, run: Path, c: dict, args) -> tuple[int, float]:
+    """(stage-1 epochs that fill --time-budget at ``c``, the s/iteration they assume): the
+    median iteration (after two) of a probe, ``PROBE_ITERS`` iterations of the same
+    training (optimiser steps included; a few timed renders without them, the plan's
+    budget.iteration_seconds, read 1.5x slow here)."""
     if run.exists():
         shutil.rmtree(run)
-    mc = AvatarConfig(**{k: c[k] for k in MODEL_KEYS}, anisotropic=c["anisotropic"],
-                      learn_opacity=c["learn_opacity"], motion_refinement=False)
-    tc = TrainConfig(epochs=DEMO["epochs"], image_size=c["image_size"], backend=args.backend,
-                     ckpt_every=0, scale_warmup_iters=args.scale_warmup, seed=0)
+    tc = dataclasses.replace(budget_train_config(args), image_size=c["image_size"])
     torch.manual_seed(0)
-    s = train_stage1(data, run, tc, mc, progress=False, stop_after=args.iters)
+    train_stage1(data, run, tc, model_config(c), progress=False, stop_after=PROBE_ITERS)
+    tot = [h["time"]["total"] for h in io.read_json(history_path(run, 1))["iterations"]]
+    s1 = median(tot[min(2, len(tot) - 1):])
+    shutil.rmtree(run)
+    return max(1, round(60 * args.time_budget / (n_frames * s1))), s1
+
+
+def train(data: Path, run: Path, c: dict, args, epochs: int | None = None) -> dict:
+    """Stage 1 of the DEMO schedule, stopped after ``args.iters`` iterations; with
+    ``epochs`` (--time-budget) that many epochs, capped at the budget's wall time."""
+    if run.exists():
+        shutil.rmtree(run)
+    mc = model_config(c)
+    if epochs is None:
+        tc = TrainConfig(epochs=DEMO["epochs"], image_size=c["image_size"],
+                         backend=args.backend, ckpt_every=0,
+                         scale_warmup_iters=args.scale_warmup, seed=0)
+        stop, limit = args.iters, None
+    else:
+        tc = dataclasses.replace(budget_train_config(args), epochs=epochs,
+                                 image_size=c["image_size"])
+        stop, limit = None, 60 * args.time_budget
+    torch.manual_seed(0)
+    s = train_stage1(data, run, tc, mc, progress=False, stop_after=stop, time_limit=limit)
     hist = io.read_json(history_path(run, 1))["iterations"]
     tot = [h["time"]["total"] for h in hist]
     skip = min(2, len(tot) - 1)  # the first iterations build kernels, warm caches
@@ -165,14 +239,18 @@ def animation_fps(runs: dict[str, Path], args) -> dict[str, dict]:
     return out
 
 
-def evaluate(run: Path, args) -> dict:
+def evaluate(run: Path, args, score_size: int | None = None) -> dict:
+    """Test and novel-pose scores at the run's size; with ``score_size`` at that size (the
+    renders resized to it), with the subject's box and the poses used too."""
     splits = load_subject(read_config(run)["data"], check_images=False).splits
     out = {}
     for split in ("test", "novel_pose"):
         if split in splits:
             r = evaluate_run(run, split, backend=args.backend, max_frames=args.eval_frames,
-                             grid=False, stage=1)
+                             grid=False, stage=1, score_size=score_size)
             out[split] = {"psnr": r["psnr"], "ssim": r["ssim"], "frames": r["frames"]}
+            if score_size is not None:
+                out[split].update(box=r["box"], size=r["size"], poses=r["poses"])
     return out
 
 
@@ -187,17 +265,19 @@ def pareto_front(points: dict[str, tuple]) -> list[str]:
             if not any(dominates(q, p) for j, q in points.items() if j != k)]
 
 
-def fronts(rows: list[dict]) -> dict:
-    ok = [r for r in rows if math.isfinite(r["test_psnr"])]
+def fronts(rows: list[dict], key: str = "test_psnr") -> dict:
+    """The two fronts over the rows' ``key`` (test PSNR)."""
+    ok = [r for r in rows if math.isfinite(r[key])]
     return {
-        "fps_vs_test_psnr": pareto_front({r["name"]: (r["fps"], r["test_psnr"]) for r in ok}),
+        "fps_vs_test_psnr": pareto_front({r["name"]: (r["fps"], r[key]) for r in ok}),
         "train_time_vs_test_psnr": pareto_front(
-            {r["name"]: (-r["budget_s"], r["test_psnr"]) for r in ok}),
+            {r["name"]: (-r["budget_s"], r[key]) for r in ok}),
     }
 
 
 def plot(rows: list[dict], fr: dict, path: Path, title: str,
-         base_label: str = "DEMO point") -> Path:
+         base_label: str = "DEMO point", key: str = "test_psnr",
+         ylabel: str = "test PSNR (dB)", star: str = "demo") -> Path:
     """Both panels to a PNG, written atomically."""
     import matplotlib
 
@@ -209,15 +289,15 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
     panels = [(axes[0], "fps", "animation FPS (stage 1, log)", fr["fps_vs_test_psnr"], 1),
               (axes[1], "budget_s", "training seconds for the budget (log)",
                fr["train_time_vs_test_psnr"], -1)]
-    for ax, key, xlabel, front, sign in panels:
+    for ax, xkey, xlabel, front, sign in panels:
         for r in rows:
-            demo, on = r["name"] == "demo", r["name"] in front
-            ax.scatter(r[key], r["test_psnr"], s=220 if demo else 45,
+            demo, on = r["name"] == star, r["name"] in front
+            ax.scatter(r[xkey], r[key], s=220 if demo else 45,
                        marker="*" if demo else "o", zorder=3,
                        c="tab:red" if demo else ("tab:blue" if on else "tab:gray"),
                        edgecolors="tab:blue" if on else "none", linewidths=1.5,
                        label=base_label if demo else None)
-            ax.annotate(r["name"], (r[key], r["test_psnr"]), textcoords="offset points",
+            ax.annotate(r["name"], (r[xkey], r[key]), textcoords="offset points",
                         xytext=(6, 5), fontsize=8)
         ax.set_xscale("log")
         ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
@@ -225,7 +305,7 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.margins(0.12)
         (x0, x1), (y0, _) = ax.get_xlim(), ax.get_ylim()
-        pts = sorted((r[key], r["test_psnr"]) for r in rows if r["name"] in front)
+        pts = sorted((r[xkey], r[key]) for r in rows if r["name"] in front)
         if pts:  # the boundary of the region the front dominates, as a staircase
             if sign > 0:  # more FPS is better: PSNR falls along the front
                 xs, ys = [x0], [pts[0][1]]
@@ -241,13 +321,127 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
             ax.set_xlim(x0, x1)
             ax.set_ylim(bottom=y0)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel("test PSNR (dB)")
+        ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     io.write_figure(path, fig, dpi=110)
     return path
+
+
+def by_time(p, args, argv, data: Path, source: dict, env: dict, base: dict,
+            t_all: float) -> int:
+    """--time-budget MIN: the plan's row and the chosen configs, each trained for MIN
+    minutes of wall time, scored at the subject's size (the module docstring)."""
+    q, minutes = args.quick, args.time_budget
+    load0 = os.getloadavg()
+    print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}", flush=True)
+    known = (QUICK_CONFIGS + QUICK_EXTRA) if q else CONFIGS
+    names = args.configs or list(QUICK_BUDGET_CONFIGS if q else BUDGET_CONFIGS)
+    unknown = set(names) - {n for n, _, _ in known} - {"budget"}
+    if unknown:
+        p.error(f"unknown configs {sorted(unknown)}; known: budget, "
+                f"{', '.join(n for n, _, _ in known)}")
+    subject = load_subject(data, splits=["train"])
+    native = max(subject["train"].image_size)
+    print(f"budget by need: what `gavatar train --time-budget {minutes:g}` plans for {data} "
+          f"...", flush=True)
+    t0 = time.perf_counter()
+    bc, plan_record = plan(data, base, args)
+    plan_s = time.perf_counter() - t0
+    print(f"  plan ({plan_s:.0f} s): {bc['image_size']} px, UV {bc['query_res']}", flush=True)
+    configs = [("budget", "budget", bc)] + [(n, a, {**base, **ch}) for n, a, ch in known
+                                            if n in names and n != "budget"]
+    print(f"{len(configs)} configurations, stage 1 only, each for {minutes:g} min of wall "
+          f"time (epochs from its measured s/iter, capped at {minutes:g} min), motion "
+          f"refinement off, LPIPS off; scored at {native} px (the subject's size); FPS: "
+          f"{args.frames} frames of `{MOTION}` after {args.warmup}; PSNR: first "
+          f"{args.eval_frames} frames of test and novel_pose", flush=True)
+    work = Path(args.workdir or CACHE / f"{'pareto_quick' if q else 'pareto'}_budget_runs")
+    rows, same = [], {}
+    for name, axis, c in configs:
+        twin = next((r["name"] for r in rows if r.get("config") == c), None)
+        if twin is not None:  # the plan's point is one of the fixed ones: trained once
+            same[name] = twin
+            rows.append({"name": name, "axis": axis, "same_as": twin})
+            print(f"  {name}: the same configuration as {twin}: not trained again", flush=True)
+            continue
+        print(f"  {name}: UV {c['query_res']}, {c['image_size']} px, MLP {c['mlp_depth']}x"
+              f"{c['mlp_width']}, {c['feat_channels']} ch, {variant(c)} ...", flush=True)
+        t0 = time.perf_counter()
+        run = work / name
+        epochs, s1 = epochs_within(data, len(subject["train"]), work / f"{name}_probe", c,
+                                   args)
+        tr = train(data, run, c, args, epochs=epochs)
+        ev = evaluate(run, args, score_size=native)
+        rows.append({"name": name, "axis": axis, "config": c, "variant": variant(c), **tr,
+                     "epochs": epochs, "probe_s_per_iter": s1,
+                     "total_iterations": epochs * len(subject["train"]),
+                     "schedule_done": tr["iterations"] / (epochs * len(subject["train"])),
+                     "test_psnr": ev["test"]["psnr"],
+                     "test_box_psnr": ev["test"]["box"]["psnr"],
+                     "novel_pose_psnr": ev.get("novel_pose", {}).get("psnr"),
+                     "novel_pose_box_psnr": ev.get("novel_pose", {}).get("box", {}).get("psnr"),
+                     "eval": ev, "run": str(run), "seconds": time.perf_counter() - t0})
+        r = rows[-1]
+        print(f"    {epochs} epochs planned ({s1:.3f} s/iter probed), {r['iterations']} "
+              f"iterations in {r['wall_s']:.0f} s ({r['s_per_iter']:.3f} s/iter); test "
+              f"{r['test_psnr']:.2f} dB (box {r['test_box_psnr']:.2f}) at {native} px",
+              flush=True)
+    print("  animation FPS, all configs taking turns frame by frame ...", flush=True)
+    anim = animation_fps({r["name"]: Path(r["run"]) for r in rows if "run" in r}, args)
+    for r in rows:
+        if "run" in r:
+            r["fps"] = anim[r["name"]]["fps"]
+            r["animation"] = anim[r["name"]]
+    by = {r["name"]: r for r in rows}
+    rows = [{**by[r["same_as"]], **r} if "same_as" in r else r for r in rows]
+    fr = fronts(rows, "test_box_psnr")
+    print(tables.PARETO_BUDGET.text({"results": rows, "fronts": fr}))
+    for k, v in fr.items():
+        print(f"Pareto front {k} (test PSNR over the subject's box): {', '.join(v)}")
+    elapsed = time.perf_counter() - t_all
+    title = (f"budget by need ({minutes:g} min) against fixed configs, each trained "
+             f"{minutes:g} min (stage 1; {env['opencl_device'].split(' (')[0]})")
+    png = plot(rows, fr, args.png, title, "budget (plan)", key="test_box_psnr",
+               ylabel=f"test PSNR, subject's box, at {native} px (dB)", star="budget")
+    load = os.getloadavg()
+    out = write_json(args.json, {
+        "benchmark": "pareto", "mode": "time_budget", "command": command("pareto.py", argv),
+        "environment": env, "data": source, "base_point": {"name": "QUICK" if q else "DEMO",
+                                                            **base},
+        "time_budget": {"minutes": minutes, "plan": plan_record, "plan_seconds": plan_s,
+                        "budget_row": {k: bc[k] for k in ("image_size", "query_res")},
+                        "same_as": same},
+        "protocol": {
+            "training": f"stage 1 only, every row for {minutes:g} min of wall time: "
+                        f"epochs = round({minutes:g} min / (train frames x its stage-1 "
+                        f"s/iter: the median of a {PROBE_ITERS}-iteration probe of the same "
+                        f"training), the loop capped "
+                        f"at {minutes:g} min (time_limit); TrainConfig's defaults "
+                        f"(scale warm-up scaled from the paper's), batch 1, seed 0, motion "
+                        f"refinement off, LPIPS off",
+            "time_limit_s": 60 * minutes, "motion_refinement": False, "lpips": False,
+            "score_size": native,
+            "psnr": f"evaluate_run, first {args.eval_frames} frames of test (stored poses) "
+                    f"and novel_pose (true poses where the subject has them), at {native} px "
+                    f"(the subject's size; renders enlarged bilinearly), whole frame and "
+                    f"the subject's box (true masks)",
+            "fps": f"stage 1, decode cached once, model.render per frame of `{MOTION}` at "
+                   f"the config's render size, median of {args.frames} frames after "
+                   f"{args.warmup}; configs take turns frame by frame",
+            "budget_s": "s_per_iter (median after 2) x iterations; wall_s: the loop's",
+            "backend": args.backend},
+        "fronts": fr, "fronts_note": "over test PSNR in the subject's box at the subject's "
+                                     "size; fps_vs_test_psnr maximises FPS, "
+                                     "train_time_vs_test_psnr minimises budget_s",
+        "load_average_start": list(load0), "load_average_end": list(load),
+        "threads": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "POCL_MAX_PTHREAD_COUNT")
+                    if k in os.environ},
+        "results": rows, "plot": str(png), "seconds": elapsed})
+    print(f"wrote {out} and {png} ({elapsed:.0f} s)")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -266,7 +460,14 @@ def main(argv=None) -> int:
     p.add_argument("--backend", default="opencl", choices=["opencl", "torch"])
     p.add_argument("--workdir", default=None, help="where the runs go (default: the cache)")
     p.add_argument("--png", default=None)
+    p.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+                   help="add the `budget` row (what gavatar train --time-budget MIN plans) "
+                   "and train every row for MIN minutes of wall time, not --iters; scored "
+                   "at the subject's size (default configs: budget, "
+                   f"{', '.join(BUDGET_CONFIGS)})")
     args = p.parse_args(argv)
+    if args.time_budget is not None and not args.time_budget > 0:
+        p.error(f"--time-budget: minutes must be > 0, got {args.time_budget}")
     q = args.quick
     args.iters = args.iters or (12 if q else 150)
     if args.scale_warmup is None:
@@ -296,6 +497,8 @@ def main(argv=None) -> int:
     if args.data:
         print(f"data: {data}")
     base = _base(q)
+    if args.time_budget is not None:
+        return by_time(p, args, argv, data, source, env, base, t_all)
     configs = QUICK_CONFIGS if q else CONFIGS
     if args.configs:
         unknown = set(args.configs) - {n for n, _, _ in configs}

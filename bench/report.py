@@ -177,6 +177,30 @@ def pareto_section(d: dict) -> list[str]:
     return out
 
 
+def pareto_hard_section(d: dict) -> list[str]:
+    """pareto.py --time-budget: the budget-by-need plan against fixed configurations, each
+    trained for the same wall time, scored at the subject's size."""
+    tb, pr, fr = d["time_budget"], d["protocol"], d["fronts"]
+    plan, mins = tb["plan"], tb["minutes"]
+    load = d.get("load_average_start"), d.get("load_average_end")
+    threads = " ".join(f"{k}={v}" for k, v in d.get("threads", {}).items())
+    out = [_made(d, f"; {d['data']['path'].rsplit('/', 1)[-1]}; every row stage 1 for "
+                 f"{mins:g} min of wall time") + ":", ""] + tables.PARETO_BUDGET.markdown(d)
+    out += ["", f"The budget row is what `gavatar train --time-budget {mins:g}` plans for the "
+            f"subject: {plan['image_size']} px, UV {plan['query_res']} ("
+            + "; ".join(plan["reasons"]) + "). " + pr["training"][:1].upper() + pr["training"][1:]
+            + ". PSNR: " + pr["psnr"]
+            + f". Pareto front over the box PSNR, against FPS (F): "
+            f"{', '.join(fr['fps_vs_test_psnr'])}; against training time (T): "
+            f"{', '.join(fr['train_time_vs_test_psnr'])}. Plot: "
+            f"`bench/results/{Path(d['plot']).name}`."]
+    if load[0] and load[1]:
+        out[-1] += (f" Load average {load[0][0]:.2f} at the start, {load[1][0]:.2f} at the "
+                    f"end (2 cores shared with other jobs)"
+                    + (f"; run with {threads}" if threads else "") + ".")
+    return out + [f"- {note}" for note in d.get("notes", [])]
+
+
 def demo_section(d: dict) -> list[str]:
     """demo.json: the report.json of a ``gavatar demo`` run, copied into bench/results."""
     st, tt = d["steps_seconds"], d["training_seconds"]
@@ -268,7 +292,8 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
              + train_ab_section(d), False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
-            ("pareto", pareto_section, False), ("ablation", ablation_section, False),
+            ("pareto", pareto_section, False), ("pareto_hard", pareto_hard_section, False),
+            ("ablation", ablation_section, False),
             ("ablation_refine", lambda d: ["Motion refinement with its controls (the prior, "
                                            "the delayed start, the depth held, zero-mean "
                                            "corrections):", ""] + ablation_section(d), False),

@@ -268,6 +268,29 @@ PARETO = Table(
          "iterations; FPS: stage-1 animation at the render size, decode cached, median)")
 
 
+def _fb(frame: str, box: str) -> Callable[[dict], str | None]:
+    return lambda r: None if r.get(frame) is None else f"{r[frame]:.2f} / {r[box]:.2f}"
+
+
+#: bench/pareto.py --time-budget: every row trained for the same wall time.
+PARETO_BUDGET = Table(
+    lambda d: [
+        Col("config", lambda r: r["name"] + (f" (= {r['same_as']})" if r.get("same_as")
+                                             else ""), left=True),
+        Col("UV", "config.query_res"), Col("image", "config.image_size", short="img"),
+        Col("Gaussians", "num_gaussians", short="Gauss"),
+        Col("epochs", "epochs", short="ep"), Col("iterations", "iterations", short="iters"),
+        Col("s/iter", "s_per_iter", "{:.3f}"), Col("train s", "wall_s", "{:.0f}"),
+        Col("FPS", "fps", "{:.1f}"),
+        Col("test PSNR (frame / box)", _fb("test_psnr", "test_box_psnr"), short="test dB"),
+        Col("novel-pose PSNR (frame / box)", _fb("novel_pose_psnr", "novel_pose_box_psnr"),
+            short="novel dB"),
+        Col("front", _front(d), left=True)],
+    rows=lambda d: d["results"],
+    note="(every row trained for the same wall time; PSNR at the subject's size, renders "
+         "enlarged; front over the box PSNR: F against FPS, T against training time)")
+
+
 # --- the demo's report.json (README only) -----------------------------------------------
 
 _SPLITS = ("test", "novel_pose", "novel_view")  # the report's keys are sorted: this order

@@ -210,6 +210,47 @@ def test_pareto_quick(tmp_path, report):
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_pareto_time_budget_quick(tmp_path, report):
+    """bench/pareto.py --time-budget: the `budget` row is the plan gavatar train
+    --time-budget makes for the subject, every row trains for the same wall time (its
+    schedule sized to it) and is scored at the subject's size, renders enlarged."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        from pareto import _base, model_config
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+    from gavatar_cl.app.train import budget_configs
+    from gavatar_cl.train.stage1 import TrainConfig
+    from gavatar_cl.train.stage2 import Stage2Config
+
+    d = _run("pareto.py", tmp_path / "pareto_budget.json", "--time-budget", "0.05",
+             "--png", str(tmp_path / "pb.png"), "--workdir", str(tmp_path / "runs"))
+    rows = {r["name"]: r for r in d["results"]}
+    assert d["mode"] == "time_budget" and d["results"][0]["name"] == "budget"
+    assert set(rows) == {"budget", "demo", "img32"}
+    tc, mc, _, plan = budget_configs(d["data"]["path"], 0.05, TrainConfig(),
+                                     model_config(_base(True)), Stage2Config(),
+                                     log=lambda m: None)
+    b = rows["budget"]["config"]
+    assert (b["image_size"], b["query_res"]) == (plan.image_size, plan.query_res)
+    assert d["time_budget"]["plan"]["query_res"] == plan.query_res
+    assert {k: v for k, v in b.items() if k not in ("image_size", "query_res")} == \
+        {k: v for k, v in _base(True).items() if k not in ("image_size", "query_res")}
+    native = d["protocol"]["score_size"]
+    assert native == 64 and rows["img32"]["config"]["image_size"] == 32
+    assert d["protocol"]["time_limit_s"] == pytest.approx(3.0)
+    for name, r in rows.items():
+        twin = r.get("same_as")
+        if twin:  # the plan's point among the fixed ones: one training, the same numbers
+            assert rows[twin]["config"] == r["config"] and rows[twin]["run"] == r["run"]
+        for split in ("test", "novel_pose"):
+            assert r["eval"][split]["size"] == native, (name, split)
+            assert r["eval"][split]["box"]["psnr"] > 0, (name, split)
+        assert 1 <= r["iterations"] <= r["total_iterations"] == r["epochs"] * 8, name
+        assert r["fps"] > 0, name
+    _rows_in_readme(report.pareto_hard_section(d), len(rows))
+
+
 def test_viewer_quick(tmp_path):
     """bench/viewer.py: the page's own FPS readout in headless Chromium, per stage."""
     import os

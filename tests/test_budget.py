@@ -95,3 +95,17 @@ def test_cli_plan_only(subject, tmp_path, capsys):
     assert not (out / "config.json").exists()  # planned, not trained
     with pytest.raises(SystemExit):
         main(["train", "--data", str(subject), "--out", str(out), "--time-budget", "-1"])
+
+
+def test_time_limit_stops_the_stage(subject, tmp_path):
+    """``time_limit`` caps a stage's wall time: 0 s stops after the first iteration, with
+    the checkpoint there (the schedule's length unchanged)."""
+    from gavatar_cl.runs import checkpoint_path, read_checkpoint
+    from gavatar_cl.train.stage1 import train_stage1
+
+    tc = TrainConfig(epochs=3, image_size=32, ckpt_every=0)
+    mc = AvatarConfig(query_res=32, feat_res=16, feat_channels=8, mlp_width=16, mlp_depth=2,
+                      mlp_skip=1, motion_refinement=False)
+    s = train_stage1(subject, tmp_path / "run", tc, mc, progress=False, time_limit=0.0)
+    assert s["iterations"] == 1 and s["total_iterations"] == 3 * 4
+    assert read_checkpoint(checkpoint_path(tmp_path / "run", 1))["iteration"] == 1

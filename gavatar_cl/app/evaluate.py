@@ -45,7 +45,8 @@ def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | 
                  lpips_weights: str | None = None, loaded: tuple | None = None,
                  smpl: str | os.PathLike | None = None,
                  uv: str | os.PathLike | None = None,
-                 refine_test_poses: int | None = None) -> dict:
+                 refine_test_poses: int | None = None,
+                 score_size: int | None = None) -> dict:
     """Render a trained run's avatar for every frame of ``split`` (test / novel_pose /
     novel_view / train) with the split's poses and cameras, and compare with the images.
 
@@ -60,7 +61,10 @@ def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | 
     ``lpips_weights``: a local LPIPS file adds LPIPS (inputs normalised to [-1, 1] as LPIPS
     expects). The truth is composited onto the run's background with its masks as in
     training (with the true masks, ``SPLIT/masks_true/``, when the subject has them), and
-    the render uses that background. Metrics over the whole frame and over the subject's
+    the render uses that background. ``score_size``: compare at this size instead of the
+    run's render size (e.g. the subject's own, so runs of different render sizes compare
+    fairly): the truth is resized to it, the renders enlarged (or shrunk) to it
+    bilinearly. Metrics over the whole frame and over the subject's
     bounding box in each frame (from the true mask where there is one): the whole frame is
     mostly background, which flatters every number.
 
@@ -121,10 +125,19 @@ def evaluate_run(run: str | os.PathLike, split: str = "test", *, backend: str | 
             renders.append(out.images[0].clamp(0, 1))
     ren = torch.stack(renders)
     gt = images[:n]
+    if score_size is not None and score_size != size:
+        if score_size < 1:
+            raise ValueError(f"score_size: must be >= 1 pixel, got {score_size}")
+        gt = training_images(truth_sp, cfg, score_size, model.body.num_joints)[0][:n]
+        ren = torch.nn.functional.interpolate(ren, size=(score_size, score_size),
+                                              mode="bilinear", align_corners=False,
+                                              antialias=score_size < size).clamp(0, 1)
+        size = score_size
     p, s = psnr(ren, gt), ssim(ren, gt)
     boxes = [mask_box(truth_sp.mask(i), size) for i in range(n)]
     bp, bs = box_metrics(ren, gt, boxes)
-    res = {"split": split, "stage": stage, "frames": n, "psnr": float(p.mean()),
+    res = {"split": split, "stage": stage, "frames": n, "size": size,
+           "psnr": float(p.mean()),
            "ssim": float(s.mean()),
            "box": {"psnr": float(bp.mean()), "ssim": float(bs.mean()),
                    "mask": "true" if true_masks is not None else "data"},

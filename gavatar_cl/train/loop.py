@@ -82,9 +82,13 @@ def _perm(seed: int, epoch: int, n: int) -> torch.Tensor:
 def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
         batch_size: int, seed: int, ckpt_every: int, optims: list[Optim], step: StepFn,
         ckpt: Path, history_file: Path, log: Log, resume: bool, progress: bool,
-        stop_after: int | None, lr_warmup: int = 0, dist: Dist | None = None) -> dict:
+        stop_after: int | None, lr_warmup: int = 0, dist: Dist | None = None,
+        time_limit: float | None = None) -> dict:
     """Run (or resume) one stage. Returns a summary dict; raises :class:`TrainingError` on
     a non-finite loss, naming the iteration and the last good checkpoint.
+
+    ``time_limit``: stop (with a checkpoint, as ``stop_after`` does) at the first iteration
+    end past this many seconds of this session's loop: a wall-clock cap on the stage.
 
     ``lr_warmup``: the first iterations' learning rates ramp linearly up to the schedule's
     (Adam's first steps are full-sized whatever the gradient, which would knock a trained
@@ -215,6 +219,10 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
                     f"{np.mean([h['time']['total'] for h in ep]):.3f} s/iter, lr {lr:.2e}")
             if ckpt_every and it % ckpt_every == 0 and it < stop:
                 save(it)
+            if time_limit is not None and time.perf_counter() - t_start >= time_limit:
+                # one process only: ranks that disagreed on stopping would deadlock
+                if not dist.active:
+                    break
     except DistError as exc:
         raise DistError(f"stage {stage}, iteration {it}: {exc}; last good checkpoint: "
                         f"{last_good or 'none written yet'} (continue with --resume)") from None

@@ -156,7 +156,7 @@ def resolve_mask(mode: str, subject, background) -> str:
 def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                  train_cfg: TrainConfig, model_cfg: AvatarConfig, *, resume: bool = False,
                  progress: bool = True, stop_after: int | None = None,
-                 body: BodySpec | None = None) -> dict:
+                 body: BodySpec | None = None, time_limit: float | None = None) -> dict:
     """Train stage 1. Returns a summary dict (iterations, final loss and PSNR, timings).
 
     Args:
@@ -169,6 +169,8 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             (SMPL/SMPL-X from ``$GAVATAR_SMPL_DIR``). Remembered in ``config.json``.
         stop_after: stop (with a checkpoint) after this many iterations in total, as if
             killed there; used to test resuming.
+        time_limit: stop (with a checkpoint) once the loop has run this many seconds
+            (a wall-clock cap; one process only, ignored under torchrun).
     Raises:
         TrainingError: NaN/Inf loss (naming the iteration and the last good checkpoint).
         RunError: a missing, corrupt or mismatched checkpoint on resume.
@@ -370,6 +372,6 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,
                ckpt_every=train_cfg.ckpt_every, optims=optims, step=step,
                ckpt=checkpoint_path(out, 1), history_file=history_path(out, 1), log=log,
-               resume=resume, progress=progress, stop_after=stop_after)
+               resume=resume, progress=progress, stop_after=stop_after, time_limit=time_limit)
     summary["notes"] = list(subject.notes)  # e.g. which pose file was read
     return summary
