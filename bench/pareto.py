@@ -3,8 +3,9 @@
     python bench/pareto.py --data /tmp/subj   # 9 configurations around the DEMO point
     python bench/pareto.py                    # the same on a reduced generated subject
     python bench/pareto.py --quick            # a tiny generated subject, 3 configs (tests)
-    python bench/pareto.py --data /tmp/hard --time-budget 6 --json bench/results/pareto_hard.json
-                                              # budget by need against fixed configs, 6 min each
+    python bench/pareto.py --data HARD --time-budget 4 --configs budget demo img128 img512 \
+        --eval-frames 8 --json bench/results/pareto_hard.json
+                                              # budget by need against fixed configs, 4 min each
 
 One axis at a time is varied around the DEMO point of gavatar_cl/app/demo.py (256 px renders,
 UV 128, a 32-channel feature tensor, a 6x128 MLP, isotropic Gaussians of opacity 1 -- the
@@ -354,7 +355,7 @@ def by_time(p, args, argv, data: Path, source: dict, env: dict, base: dict,
     configs = [("budget", "budget", bc)] + [(n, a, {**base, **ch}) for n, a, ch in known
                                             if n in names and n != "budget"]
     print(f"{len(configs)} configurations, stage 1 only, each for {minutes:g} min of wall "
-          f"time (epochs from its measured s/iter, capped at {minutes:g} min), motion "
+          f"time (epochs from its probed s/iter, capped at {minutes:g} min), motion "
           f"refinement off, LPIPS off; scored at {native} px (the subject's size); FPS: "
           f"{args.frames} frames of `{MOTION}` after {args.warmup}; PSNR: first "
           f"{args.eval_frames} frames of test and novel_pose", flush=True)

@@ -194,6 +194,18 @@ def pareto_hard_section(d: dict) -> list[str]:
             f"{', '.join(fr['fps_vs_test_psnr'])}; against training time (T): "
             f"{', '.join(fr['train_time_vs_test_psnr'])}. Plot: "
             f"`bench/results/{Path(d['plot']).name}`."]
+    rows = d["results"]
+    for key, what in (("test_box_psnr", "test"), ("novel_pose_box_psnr", "novel-pose")):
+        best = max(rows, key=lambda r: r[key] if r[key] is not None else -1e9)
+        b = next(r for r in rows if r["name"] == "budget")
+        if best[key] is not None and b[key] is not None:
+            out[-1] += (f" Best {what} box PSNR: {best['name']} {best[key]:.2f} dB"
+                        + (", the budget row's choice." if best["config"] == b["config"] else
+                           f"; the budget row {b[key]:.2f} dB ({b[key] - best[key]:+.2f})."))
+    cut = [r["name"] for r in rows if r["iterations"] < r["total_iterations"]]
+    if cut:
+        out[-1] += (f" Cut by the {mins:g}-min cap before their schedule ended (their "
+                    f"iterations ran slower than their probe's): {', '.join(cut)}.")
     if load[0] and load[1]:
         out[-1] += (f" Load average {load[0][0]:.2f} at the start, {load[1][0]:.2f} at the "
                     f"end (2 cores shared with other jobs)"

@@ -110,6 +110,20 @@ def test_eval_refinement_off_by_default_and_recorded(run):
     assert not nov["pose_refinement"]["ran"] and "why_not" in nov["pose_refinement"]
 
 
+def test_score_size(run):
+    """``score_size``: the run's own size scores as before; another size compares the
+    resized render with the truth at that size (frame and box), and says so."""
+    size = json.loads((run / "config.json").read_text())["image_size"]
+    base = evaluate_run(run, "novel_pose", grid=False)
+    same = evaluate_run(run, "novel_pose", grid=False, score_size=size)
+    assert same["psnr"] == base["psnr"] and same["box"] == base["box"]
+    big = evaluate_run(run, "novel_pose", grid=False, score_size=2 * size)
+    assert base["size"] == size and big["size"] == 2 * size
+    assert 0 < big["box"]["psnr"] < 100 and big["psnr"] != base["psnr"]
+    with pytest.raises(ValueError, match="score_size"):
+        evaluate_run(run, "novel_pose", grid=False, score_size=0)
+
+
 def test_novel_pose_renders_with_true_poses(run, subject, tmp_path):
     """The novel-pose split renders with body_parms_true.npz: without it, the stored
     (noisy) poses score lower."""
