@@ -266,19 +266,17 @@ def pareto_front(points: dict[str, tuple]) -> list[str]:
             if not any(dominates(q, p) for j, q in points.items() if j != k)]
 
 
-def fronts(rows: list[dict], key: str = "test_psnr") -> dict:
-    """The two fronts over the rows' ``key`` (test PSNR)."""
-    ok = [r for r in rows if math.isfinite(r[key])]
+def fronts(rows: list[dict]) -> dict:
+    ok = [r for r in rows if math.isfinite(r["test_psnr"])]
     return {
-        "fps_vs_test_psnr": pareto_front({r["name"]: (r["fps"], r[key]) for r in ok}),
+        "fps_vs_test_psnr": pareto_front({r["name"]: (r["fps"], r["test_psnr"]) for r in ok}),
         "train_time_vs_test_psnr": pareto_front(
-            {r["name"]: (-r["budget_s"], r[key]) for r in ok}),
+            {r["name"]: (-r["budget_s"], r["test_psnr"]) for r in ok}),
     }
 
 
 def plot(rows: list[dict], fr: dict, path: Path, title: str,
-         base_label: str = "DEMO point", key: str = "test_psnr",
-         ylabel: str = "test PSNR (dB)", star: str = "demo") -> Path:
+         base_label: str = "DEMO point") -> Path:
     """Both panels to a PNG, written atomically."""
     import matplotlib
 
@@ -290,15 +288,15 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
     panels = [(axes[0], "fps", "animation FPS (stage 1, log)", fr["fps_vs_test_psnr"], 1),
               (axes[1], "budget_s", "training seconds for the budget (log)",
                fr["train_time_vs_test_psnr"], -1)]
-    for ax, xkey, xlabel, front, sign in panels:
+    for ax, key, xlabel, front, sign in panels:
         for r in rows:
-            demo, on = r["name"] == star, r["name"] in front
-            ax.scatter(r[xkey], r[key], s=220 if demo else 45,
+            demo, on = r["name"] == "demo", r["name"] in front
+            ax.scatter(r[key], r["test_psnr"], s=220 if demo else 45,
                        marker="*" if demo else "o", zorder=3,
                        c="tab:red" if demo else ("tab:blue" if on else "tab:gray"),
                        edgecolors="tab:blue" if on else "none", linewidths=1.5,
                        label=base_label if demo else None)
-            ax.annotate(r["name"], (r[xkey], r[key]), textcoords="offset points",
+            ax.annotate(r["name"], (r[key], r["test_psnr"]), textcoords="offset points",
                         xytext=(6, 5), fontsize=8)
         ax.set_xscale("log")
         ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
@@ -306,7 +304,7 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.margins(0.12)
         (x0, x1), (y0, _) = ax.get_xlim(), ax.get_ylim()
-        pts = sorted((r[xkey], r[key]) for r in rows if r["name"] in front)
+        pts = sorted((r[key], r["test_psnr"]) for r in rows if r["name"] in front)
         if pts:  # the boundary of the region the front dominates, as a staircase
             if sign > 0:  # more FPS is better: PSNR falls along the front
                 xs, ys = [x0], [pts[0][1]]
@@ -322,7 +320,57 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
             ax.set_xlim(x0, x1)
             ax.set_ylim(bottom=y0)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel("test PSNR (dB)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    io.write_figure(path, fig, dpi=110)
+    return path
+
+
+def budget_fronts(rows: list[dict]) -> dict:
+    """--time-budget's fronts: FPS against the box PSNR of test and of novel_pose (the
+    training time is the same for every row, so it is no axis)."""
+    ok = [r for r in rows if r["test_box_psnr"] is not None
+          and math.isfinite(r["test_box_psnr"])]
+    return {f"fps_vs_{split}_psnr": pareto_front(
+        {r["name"]: (r["fps"], r[f"{split}_box_psnr"]) for r in ok
+         if r[f"{split}_box_psnr"] is not None}) for split in ("test", "novel_pose")}
+
+
+def plot_budget(rows: list[dict], fr: dict, path: Path, title: str, native: int) -> Path:
+    """--time-budget's PNG: FPS (log) against test and novel-pose box PSNR, the plan's row
+    starred, a row that is the plan's point named with it, the fronts joined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    alias = {r["same_as"]: r["name"] for r in rows if r.get("same_as")}
+    shown = [r for r in rows if not r.get("same_as")]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for ax, split in zip(axes, ("test", "novel_pose"), strict=True):
+        key, front = f"{split}_box_psnr", set(fr[f"fps_vs_{split}_psnr"])
+        for r in shown:
+            plan = r["name"] == "budget" or alias.get(r["name"]) == "budget"
+            on = r["name"] in front
+            ax.scatter(r["fps"], r[key], s=220 if plan else 45, marker="*" if plan else "o",
+                       c="tab:red" if plan else ("tab:blue" if on else "tab:gray"), zorder=3,
+                       edgecolors="tab:blue" if on else "none", linewidths=1.5)
+            label = r["name"] + (f" = {alias[r['name']]}" if r["name"] in alias else "")
+            ax.annotate(f"{label} ({r['config']['image_size']} px, UV "
+                        f"{r['config']['query_res']})", (r["fps"], r[key]),
+                        textcoords="offset points", xytext=(6, 5), fontsize=8)
+        pts = sorted((r["fps"], r[key]) for r in shown if r["name"] in front)
+        ax.plot(*zip(*pts, strict=True), c="tab:blue", lw=1, zorder=2, label="Pareto front")
+        ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.margins(0.15)
+        ax.set_xlabel("animation FPS (stage 1, log)")
+        ax.set_ylabel(f"{split} PSNR, subject's box, at {native} px (dB)")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(loc="best", fontsize=8)
     fig.suptitle(title, fontsize=10)
@@ -398,15 +446,14 @@ def by_time(p, args, argv, data: Path, source: dict, env: dict, base: dict,
             r["animation"] = anim[r["name"]]
     by = {r["name"]: r for r in rows}
     rows = [{**by[r["same_as"]], **r} if "same_as" in r else r for r in rows]
-    fr = fronts(rows, "test_box_psnr")
+    fr = budget_fronts(rows)
     print(tables.PARETO_BUDGET.text({"results": rows, "fronts": fr}))
     for k, v in fr.items():
-        print(f"Pareto front {k} (test PSNR over the subject's box): {', '.join(v)}")
+        print(f"Pareto front {k} (PSNR over the subject's box): {', '.join(v)}")
     elapsed = time.perf_counter() - t_all
     title = (f"budget by need ({minutes:g} min) against fixed configs, each trained "
              f"{minutes:g} min (stage 1; {env['opencl_device'].split(' (')[0]})")
-    png = plot(rows, fr, args.png, title, "budget (plan)", key="test_box_psnr",
-               ylabel=f"test PSNR, subject's box, at {native} px (dB)", star="budget")
+    png = plot_budget(rows, fr, args.png, title, native)
     load = os.getloadavg()
     out = write_json(args.json, {
         "benchmark": "pareto", "mode": "time_budget", "command": command("pareto.py", argv),
@@ -434,9 +481,9 @@ def by_time(p, args, argv, data: Path, source: dict, env: dict, base: dict,
                    f"{args.warmup}; configs take turns frame by frame",
             "budget_s": "s_per_iter (median after 2) x iterations; wall_s: the loop's",
             "backend": args.backend},
-        "fronts": fr, "fronts_note": "over test PSNR in the subject's box at the subject's "
-                                     "size; fps_vs_test_psnr maximises FPS, "
-                                     "train_time_vs_test_psnr minimises budget_s",
+        "fronts": fr, "fronts_note": "FPS against the PSNR in the subject's box at the "
+                                     "subject's size, of test and of novel_pose (every row "
+                                     "trained for the same wall time)",
         "load_average_start": list(load0), "load_average_end": list(load),
         "threads": {k: os.environ[k] for k in ("OMP_NUM_THREADS", "POCL_MAX_PTHREAD_COUNT")
                     if k in os.environ},

@@ -190,9 +190,9 @@ def pareto_hard_section(d: dict) -> list[str]:
             f"subject: {plan['image_size']} px, UV {plan['query_res']} ("
             + "; ".join(plan["reasons"]) + "). " + pr["training"][:1].upper() + pr["training"][1:]
             + ". PSNR: " + pr["psnr"]
-            + f". Pareto front over the box PSNR, against FPS (F): "
-            f"{', '.join(fr['fps_vs_test_psnr'])}; against training time (T): "
-            f"{', '.join(fr['train_time_vs_test_psnr'])}. Plot: "
+            + f". Pareto front of FPS against box PSNR, test (t): "
+            f"{', '.join(fr['fps_vs_test_psnr'])}; novel pose (n): "
+            f"{', '.join(fr['fps_vs_novel_pose_psnr'])}. Plot: "
             f"`bench/results/{Path(d['plot']).name}`."]
     rows = d["results"]
     for key, what in (("test_box_psnr", "test"), ("novel_pose_box_psnr", "novel-pose")):

@@ -272,6 +272,12 @@ def _fb(frame: str, box: str) -> Callable[[dict], str | None]:
     return lambda r: None if r.get(frame) is None else f"{r[frame]:.2f} / {r[box]:.2f}"
 
 
+def _budget_front(d: dict) -> Callable[[dict], str]:
+    fr = d["fronts"]
+    return lambda r: (("t" if r["name"] in fr["fps_vs_test_psnr"] else "")
+                      + ("n" if r["name"] in fr["fps_vs_novel_pose_psnr"] else "")) or "-"
+
+
 #: bench/pareto.py --time-budget: every row trained for the same wall time.
 PARETO_BUDGET = Table(
     lambda d: [
@@ -287,10 +293,10 @@ PARETO_BUDGET = Table(
         Col("test PSNR (frame / box)", _fb("test_psnr", "test_box_psnr"), short="test dB"),
         Col("novel-pose PSNR (frame / box)", _fb("novel_pose_psnr", "novel_pose_box_psnr"),
             short="novel dB"),
-        Col("front", _front(d), left=True)],
+        Col("front", _budget_front(d), left=True)],
     rows=lambda d: d["results"],
     note="(every row trained for the same wall time; PSNR at the subject's size, renders "
-         "enlarged; front over the box PSNR: F against FPS, T against training time)")
+         "enlarged; front: on the FPS-against-box-PSNR front of test (t) or novel pose (n))")
 
 
 # --- the demo's report.json (README only) -----------------------------------------------
