@@ -305,6 +305,8 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
             ("pareto", pareto_section, False), ("pareto_hard", pareto_hard_section, False),
+            ("pareto_hard8", lambda d: ["The same with 8 minutes a row:", ""]
+             + pareto_hard_section(d), False),
             ("ablation", ablation_section, False),
             ("ablation_refine", lambda d: ["Motion refinement with its controls (the prior, "
                                            "the delayed start, the depth held, zero-mean "
