@@ -130,8 +130,9 @@ def model_config(c: dict) -> AvatarConfig:
                         learn_opacity=c["learn_opacity"], motion_refinement=False)
 
 
-def budget_train_config(args) -> TrainConfig:
-    """--time-budget's TrainConfig (epochs and size are set per configuration)."""
+def base_train_config(args) -> TrainConfig:
+    """The DEMO schedule's stage-1 TrainConfig every configuration starts from (its render
+    size, and with --time-budget its epochs, are set per configuration)."""
     return TrainConfig(epochs=DEMO["epochs"], image_size=DEMO["image_size"],
                        backend=args.backend, ckpt_every=0, seed=0)
 
@@ -139,7 +140,7 @@ def budget_train_config(args) -> TrainConfig:
 def plan(data: Path, base: dict, args) -> tuple[dict, dict]:
     """(the budget row's configuration, the plan's record): the render size and UV
     resolution budget_configs (``gavatar train --time-budget``) plans for ``data``."""
-    tc, mc, _, b = budget_configs(data, args.time_budget, budget_train_config(args),
+    tc, mc, _, b = budget_configs(data, args.time_budget, base_train_config(args),
                                   model_config(base), Stage2Config(),
                                   log=lambda m: print(f"    {m}", flush=True))
     return {**base, "image_size": tc.image_size, "query_res": mc.query_res}, b.to_json()
@@ -156,7 +157,7 @@ def epochs_within(data: Path, n_frames: int, run: Path, c: dict, args) -> tuple[
     budget.iteration_seconds, read 1.5x slow here)."""
     if run.exists():
         shutil.rmtree(run)
-    tc = dataclasses.replace(budget_train_config(args), image_size=c["image_size"])
+    tc = dataclasses.replace(base_train_config(args), image_size=c["image_size"])
     torch.manual_seed(0)
     train_stage1(data, run, tc, model_config(c), progress=False, stop_after=PROBE_ITERS)
     tot = [h["time"]["total"] for h in io.read_json(history_path(run, 1))["iterations"]]
@@ -171,14 +172,12 @@ def train(data: Path, run: Path, c: dict, args, epochs: int | None = None) -> di
     if run.exists():
         shutil.rmtree(run)
     mc = model_config(c)
+    tc = dataclasses.replace(base_train_config(args), image_size=c["image_size"])
     if epochs is None:
-        tc = TrainConfig(epochs=DEMO["epochs"], image_size=c["image_size"],
-                         backend=args.backend, ckpt_every=0,
-                         scale_warmup_iters=args.scale_warmup, seed=0)
+        tc = dataclasses.replace(tc, scale_warmup_iters=args.scale_warmup)
         stop, limit = args.iters, None
     else:
-        tc = dataclasses.replace(budget_train_config(args), epochs=epochs,
-                                 image_size=c["image_size"])
+        tc = dataclasses.replace(tc, epochs=epochs)
         stop, limit = None, 60 * args.time_budget
     torch.manual_seed(0)
     s = train_stage1(data, run, tc, mc, progress=False, stop_after=stop, time_limit=limit)
