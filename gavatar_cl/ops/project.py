@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32
+from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32, round_up
 from gavatar_cl.cl.staging import staged
 from gavatar_cl.settings import RasterSettings
 
@@ -100,8 +100,17 @@ class _Project(torch.autograd.Function):
             def out(t):
                 return tr.output(t) if t is not None else rt.dummy
 
-            k = rt.kernel("project", "project_bwd", var)
-            tr.launch("backward", k, (n,), None, i32(n), tr.input(means3d.detach()),
+            # A CPU device takes 16 Gaussians per work-item on its SIMD lanes
+            # (project_bwd.cl), in small groups: PoCL keeps each item's private arrays
+            # (SH-3: ~5 KB) for the whole group on its thread's stack.
+            if rt.is_cpu:
+                lanes, group = 16, 16
+            else:
+                lanes, group = 1, None
+            k = rt.kernel("project_bwd", "project_bwd", dict(var, GLANES=lanes))
+            items = -(-n // lanes)
+            gsize = (round_up(items, group) if group else items,)
+            tr.launch("backward", k, gsize, (group,) if group else None, i32(n), tr.input(means3d.detach()),
                       _opt(tr, scales), _opt(tr, rotations), _opt(tr, cov3d), _opt(tr, shs),
                       *_camera_args(tr, s), tr.input(radii), tr.input(g_means2d),
                       tr.input(g_conics), tr.input(g_rgb) if shs is not None else rt.dummy,
