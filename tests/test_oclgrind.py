@@ -194,8 +194,15 @@ def test_icd_registration_in_a_fresh_process(oclgrind, tmp_path):
 # -- project, bin ------------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", list(stages.PROJ_CASES))
-def test_project(oclgrind, case):
+def test_project(oclgrind, case, layout):
     oclgrind.run(stages.test_project_matches_reference, case)
+
+
+@pytest.mark.parametrize("case", ["aniso_sh3", "iso_rgb", "cov3d_rgb", "axis_rgb"])
+def test_project_backward_lanes(oclgrind, case, monkeypatch):
+    """project_bwd.cl's 16 lanes and its one-Gaussian form: the partly filled last
+    work-item (n = 403) reads and writes nothing past the buffers; the same bits."""
+    oclgrind.run(stages.test_project_backward_lanes_give_the_same_bits, case, monkeypatch)
 
 
 def test_project_cases_cover_every_cov_mode():

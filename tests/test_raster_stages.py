@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from gavatar_cl.backend import stages
+from gavatar_cl.cl import get_runtime
 from gavatar_cl.reference import blend as ref_blend
 from gavatar_cl.settings import RasterSettings
 from tests.helpers import U32, as_dtype, camera, random_scene, tol
@@ -78,6 +79,35 @@ def test_project_matches_reference(case):
         # The conic's derivatives chain through the 2x2 inverse (condition ~ the splat's
         # anisotropy, up to ~1e3 here): 256u x that condition, relative to the largest.
         torch.testing.assert_close(gb, ga, rtol=0, atol=256 * U32 * 1e3 * scale, msg=name)
+
+
+@pytest.mark.parametrize("case", list(PROJ_CASES))
+def test_project_backward_lanes_give_the_same_bits(case, monkeypatch):
+    """kernels/project_bwd.cl takes 16 Gaussians per work-item on a CPU device and one
+    elsewhere, lane by lane the same expressions: every gradient bit for bit the same,
+    the partly filled last work-item (n = 403) and culled Gaussians included."""
+    kw = PROJ_CASES[case]
+    settings = camera(sh_degree=kw.get("sh_degree") or 0)
+    scene = as_dtype(random_scene(n=403, seed=5, **kw), torch.float32)
+    scene["means3D"][::7] = settings.campos.float()  # at the eye: culled (depth < near)
+    rt = get_runtime()
+    grads = {}
+    for cpu in (True, False):
+        monkeypatch.setattr(rt, "is_cpu", cpu)
+        ins = [t.clone().requires_grad_() if t is not None else None
+               for t in _proj_inputs(scene)]
+        m, c, _, radii, _, rgb = CL.project(*ins, settings)
+        g = torch.Generator().manual_seed(11)
+        loss = (m * torch.randn(m.shape, generator=g)).sum() \
+            + (c * torch.randn(c.shape, generator=g)).sum()
+        if rgb.numel():
+            loss = loss + (rgb * torch.randn(rgb.shape, generator=g)).sum()
+        loss.backward()
+        grads[cpu] = [t.grad for t in ins if t is not None]
+    assert 0 < int((radii == 0).sum()) < 403  # some culled, most not
+    for a, b in zip(grads[True], grads[False], strict=True):
+        assert a.abs().max() > 0
+        assert torch.equal(a.view(torch.int32), b.view(torch.int32))
 
 
 def _binned(settings: RasterSettings, scene, dtype=torch.float64):
