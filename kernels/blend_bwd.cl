@@ -228,11 +228,23 @@ __kernel void reduce_slots(const int n, __global const int *slot_offset,
     int g = get_global_id(0);
     if (g >= n) return;
     float s[NG];
-    for (int q = 0; q < NG; ++q) s[q] = 0.f;
     int cnt = tiles[g];
     __global const float *src = grads + (size_t)(cnt > 0 ? slot_offset[g] : 0) * NG;
+#if NG == 9
+    /* the first eight of a slot's sums as one vector (the same adds, in slot order) */
+    float8 s8 = (float8)(0.f);
+    float s9 = 0.f;
+    for (int k = 0; k < cnt; ++k) {
+        s8 += LD8F_GLOBAL(src + k * NG);
+        s9 += src[k * NG + 8];
+    }
+    ST8F(s8, s);
+    s[8] = s9;
+#else
+    for (int q = 0; q < NG; ++q) s[q] = 0.f;
     for (int k = 0; k < cnt; ++k)
         for (int q = 0; q < NG; ++q) s[q] += src[k * NG + q];
+#endif
     /* out: one allocation, four contiguous arrays (the host's views: no copies after) */
     __global float *d_mean2d = out, *d_conic = out + 2 * (size_t)n;
     __global float *d_opacity = out + 5 * (size_t)n, *d_color = out + 6 * (size_t)n;

@@ -271,6 +271,7 @@ typedef int i16_u __attribute__((ext_vector_type(16), aligned(4)));
 typedef int i8_u __attribute__((ext_vector_type(8), aligned(4)));
 #define LD8I(p) (*(const i8_u *)(p))
 #define ST8I(v, p) (*(i8_u *)(p) = (v))
+#define LD8F_GLOBAL(p) (*(__global const f8_u *)(p))
 #else
 #define sqrt16(x) sqrt(x)
 #define FLOOR16(x) floor(x)
@@ -292,6 +293,7 @@ inline int OR16(int16 m)
 #define LD8F(p) vload8(0, p)
 #define LD8I(p) vload8(0, p)
 #define ST8I(v, p) vstore8((v), 0, p)
+#define LD8F_GLOBAL(p) vload8(0, p)
 #endif
 
 /* v's lanes picked by idx (lanes 0..15): AVX-512's one-instruction permute where the
