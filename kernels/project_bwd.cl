@@ -14,90 +14,12 @@
  *        Gaussians get zeros. True partial derivatives throughout (the conic's b enters the
  *        exponent once, as -b dx dy).
  *
- * Why lanes: PoCL does not run this kernel's work-group loop on SIMD lanes (clang's SLP pass
- * pairs the x and y arithmetic into short vectors before PoCL builds the loop, and a loop
- * holding vector values is not vectorised), so each work-item takes GLANES Gaussians itself.
- * Every lane does what a scalar work-item does, written as the same expressions (the same
- * products contract to the same fused multiply-adds), so every GLANES gives the same bits.
- * What limits it: the 16-lane gathers of the AoS inputs (3-16 scalar loads per field) and
- * the divisions; no branch is taken per Gaussian.
+ * Variants (-D): project_math.h's (why lanes, and why every GLANES gives the same bits),
+ * GRAD_MEANS, GRAD_COV, GRAD_SH.
+ * What limits it: the 16-lane gathers of the AoS inputs (SH-3: 48 per Gaussian) and scatters
+ * of the gradients, and the divisions; no branch is taken per Gaussian.
  */
-#include "common.h"
-
-#ifndef COV_MODE
-#define COV_MODE 0
-#endif
-#ifndef SH_DEGREE
-#define SH_DEGREE -1
-#endif
-#ifndef SH_STRIDE
-#define SH_STRIDE 1
-#endif
-#ifndef GLANES
-#define GLANES 1
-#endif
-
-#if GLANES == 16
-typedef float16 vf;
-typedef int16 vi;
-#define VSQRT(x) sqrt16(x)
-#define VLD(p) LD16F(p)
-#define VST(v, p) ST16F((v), (p))
-#define VLDI(p) LD16I(p)
-#elif GLANES == 1
-typedef float vf;
-typedef int vi;
-#define VSQRT(x) F_SQRT(x)
-#else
-#error "GLANES must be 1 or 16"
-#endif
-
-/* lane k = p[(i0 + k) * stride + off], the Gaussian index clamped to n - 1 (offsets from
- * the work-item's first Gaussian are small ints: one 16-lane gather on AVX-512) */
-INLINE vf gather(__global const float *p, int stride, int off, int i0, int n)
-{
-#if GLANES == 1
-    return p[(size_t)i0 * stride + off];
-#else
-    __global const float *base = p + (size_t)i0 * stride + off;
-    const int last = n - 1 - i0;
-    float t[GLANES];
-    for (int k = 0; k < GLANES; ++k) t[k] = base[imin(k, last) * stride];
-    return VLD(t);
-#endif
-}
-
-INLINE vi gather_int(__global const int *p, int i0, int n)
-{
-#if GLANES == 1
-    return p[i0];
-#else
-    const int last = n - 1 - i0;
-    int t[GLANES];
-    for (int k = 0; k < GLANES; ++k) t[k] = p[i0 + imin(k, last)];
-    return VLDI(t);
-#endif
-}
-
-/* p[(i0 + k) * stride + off] = lane k, for the lanes below n */
-INLINE void scatter(vf v, __global float *p, int stride, int off, int i0, int n)
-{
-#if GLANES == 1
-    p[(size_t)i0 * stride + off] = v;
-#else
-    __global float *base = p + (size_t)i0 * stride + off;
-    float t[GLANES];
-    VST(v, t);
-    const int m = imin(GLANES, n - i0);
-    for (int k = 0; k < m; ++k) base[k * stride] = t[k];
-#endif
-}
-
-INLINE vf vmin2(vf a, vf b) { return a < b ? a : b; }
-INLINE vf vmax2(vf a, vf b) { return a > b ? a : b; }
-
-/* entry (i, j) of the packed xx xy xz yy yz zz layout */
-#define SYM(S, i, j) (S)[(i) <= (j) ? (i) * (5 - (i)) / 2 + (j) : (j) * (5 - (j)) / 2 + (i)]
+#include "project_math.h"
 
 __kernel void project_bwd(
     const int n, __global const float *means, __global const float *scales,
@@ -114,75 +36,16 @@ __kernel void project_bwd(
     const vi live = gather_int(radii, i0, n) != 0;
     const vf zero = (vf)(0.f);
 
-    /* -- the forward, as project.cl computes it -- */
-    vf px = gather(means, 3, 0, i0, n), py = gather(means, 3, 1, i0, n),
-       pz = gather(means, 3, 2, i0, n);
-    vf vx = px * V[0] + py * V[4] + pz * V[8] + V[12];
-    vf vy = px * V[1] + py * V[5] + pz * V[9] + V[13];
-    vf tz = px * V[2] + py * V[6] + pz * V[10] + V[14];
-
-    vf S[6], sv[3];
-#if COV_MODE == 2
-    for (int k = 0; k < 6; ++k) S[k] = gather(cov3d, 6, k, i0, n);
-#elif COV_MODE == 1
-    sv[0] = gather(scales, 1, 0, i0, n) * mod;
-    sv[1] = sv[0];
-    sv[2] = sv[0];
-    {
-        vf v = sv[0] * sv[0];
-        S[0] = v; S[1] = zero; S[2] = zero; S[3] = v; S[4] = zero; S[5] = v;
-    }
-#elif COV_MODE == 3
-    for (int c = 0; c < 3; ++c) sv[c] = gather(scales, 3, c, i0, n) * mod;
-    S[0] = sv[0] * sv[0]; S[1] = zero; S[2] = zero;
-    S[3] = sv[1] * sv[1]; S[4] = zero; S[5] = sv[2] * sv[2];
-#else
-    for (int c = 0; c < 3; ++c) sv[c] = gather(scales, 3, c, i0, n) * mod;
-    vf R[9];
-    vf qr = gather(quats, 4, 0, i0, n), qx = gather(quats, 4, 1, i0, n),
-       qy = gather(quats, 4, 2, i0, n), qz = gather(quats, 4, 3, i0, n);
-    {
-        /* project.cl's quat_to_rot */
-        R[0] = 1.f - 2.f * (qy * qy + qz * qz); R[1] = 2.f * (qx * qy - qr * qz);
-        R[2] = 2.f * (qx * qz + qr * qy); R[3] = 2.f * (qx * qy + qr * qz);
-        R[4] = 1.f - 2.f * (qx * qx + qz * qz); R[5] = 2.f * (qy * qz - qr * qx);
-        R[6] = 2.f * (qx * qz - qr * qy); R[7] = 2.f * (qy * qz + qr * qx);
-        R[8] = 1.f - 2.f * (qx * qx + qy * qy);
-        vf M[9];
-        for (int r = 0; r < 3; ++r) {
-            M[r * 3 + 0] = R[r * 3 + 0] * sv[0];
-            M[r * 3 + 1] = R[r * 3 + 1] * sv[1];
-            M[r * 3 + 2] = R[r * 3 + 2] * sv[2];
-        }
-        int k = 0;
-        for (int a = 0; a < 3; ++a)
-            for (int b = a; b < 3; ++b, ++k)
-                S[k] = M[a * 3 + 0] * M[b * 3 + 0] + M[a * 3 + 1] * M[b * 3 + 1] + M[a * 3 + 2] * M[b * 3 + 2];
-    }
+    proj_lanes st;
+    project_lanes(&st, i0, n, means, scales, quats, cov3d, V, fx, fy, tanfovx, tanfovy, mod);
+    vf px = st.px, py = st.py, pz = st.pz, tz = st.tz, tx = st.tx, ty = st.ty;
+    vf ca = st.a, cb = st.b, cc = st.c;
+    vi xin = st.xin, yin = st.yin;
+    vf *S = st.S, *sv = st.sv, *T = st.T;
+#if COV_MODE == 0
+    vf *R = st.R;
+    vf qr = st.q[0], qx = st.q[1], qy = st.q[2], qz = st.q[3];
 #endif
-
-    /* project.cl's cov2d_of */
-    float limx = FRUSTUM_CLAMP * tanfovx, limy = FRUSTUM_CLAMP * tanfovy;
-    vf txtz = vx / tz, tytz = vy / tz;
-    vi xin = txtz >= -limx && txtz <= limx;
-    vi yin = tytz >= -limy && tytz <= limy;
-    vf tx = vmin2((vf)(limx), vmax2((vf)(-limx), txtz)) * tz;
-    vf ty = vmin2((vf)(limy), vmax2((vf)(-limy), tytz)) * tz;
-    vf j00 = fx / tz, j02 = -(fx * tx) / (tz * tz);
-    vf j11 = fy / tz, j12 = -(fy * ty) / (tz * tz);
-    vf T[6];
-    for (int c = 0; c < 3; ++c) {
-        T[c] = j00 * V[4 * c + 0] + j02 * V[4 * c + 2];
-        T[3 + c] = j11 * V[4 * c + 1] + j12 * V[4 * c + 2];
-    }
-    vf u[3], w[3];
-    for (int r = 0; r < 3; ++r) {
-        u[r] = SYM(S, r, 0) * T[0] + SYM(S, r, 1) * T[1] + SYM(S, r, 2) * T[2];
-        w[r] = SYM(S, r, 0) * T[3] + SYM(S, r, 1) * T[4] + SYM(S, r, 2) * T[5];
-    }
-    vf ca = T[0] * u[0] + T[1] * u[1] + T[2] * u[2] + LOWPASS;
-    vf cb = T[0] * w[0] + T[1] * w[1] + T[2] * w[2];
-    vf cc = T[3] * w[0] + T[4] * w[1] + T[5] * w[2] + LOWPASS;
     vf det = ca * cc - cb * cb;
     vf det_inv = 1.f / det;
     vf A = cc * det_inv, B = -cb * det_inv, C = ca * det_inv;
@@ -243,50 +106,22 @@ __kernel void project_bwd(
 
 #if SH_DEGREE >= 0
     {
-        const int NB = (SH_DEGREE + 1) * (SH_DEGREE + 1);
-        vf sh[(SH_DEGREE + 1) * (SH_DEGREE + 1)][3];
-        for (int k = 0; k < NB; ++k)
-            for (int c = 0; c < 3; ++c) sh[k][c] = gather(shs, SH_STRIDE * 3, 3 * k + c, i0, n);
-        /* project.cl's sh_color: which channels it clamped */
-        vf dx0 = px - camx, dy0 = py - camy, dz0 = pz - camz;
-        vf nrm = VSQRT(dx0 * dx0 + dy0 * dy0 + dz0 * dz0);
-        vf x = dx0 / nrm, y = dy0 / nrm, z = dz0 / nrm;
-#if SH_DEGREE > 1
-        vf xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
-#endif
+        vf sh[SH_COEFFS][3], col[3];
         vi clamped[3];
-        for (int c = 0; c < 3; ++c) {
-            vf res = SH_C0 * sh[0][c];
-#if SH_DEGREE > 0
-            res += -SH_C1 * y * sh[1][c] + SH_C1 * z * sh[2][c] - SH_C1 * x * sh[3][c];
-#endif
-#if SH_DEGREE > 1
-            res += SH_C2_0 * xy * sh[4][c] + SH_C2_1 * yz * sh[5][c]
-                 + SH_C2_2 * (2.f * zz - xx - yy) * sh[6][c] + SH_C2_3 * xz * sh[7][c]
-                 + SH_C2_4 * (xx - yy) * sh[8][c];
-#endif
-#if SH_DEGREE > 2
-            res += SH_C3_0 * y * (3.f * xx - yy) * sh[9][c] + SH_C3_1 * xy * z * sh[10][c]
-                 + SH_C3_2 * y * (4.f * zz - xx - yy) * sh[11][c]
-                 + SH_C3_3 * z * (2.f * zz - 3.f * xx - 3.f * yy) * sh[12][c]
-                 + SH_C3_4 * x * (4.f * zz - xx - yy) * sh[13][c] + SH_C3_5 * z * (xx - yy) * sh[14][c]
-                 + SH_C3_6 * x * (xx - 3.f * yy) * sh[15][c];
-#endif
-            res += 0.5f;
-            clamped[c] = res < 0.f;
-        }
+        load_sh(sh, shs, i0, n);
+        sh_color_lanes(&st, sh, camx, camy, camz, col, clamped);
         vf g[3];
         for (int c = 0; c < 3; ++c) g[c] = clamped[c] ? zero : gather(drgb, 3, c, i0, n);
         /* the backward's own direction (p - cam) / |p - cam| */
         vf v0 = px - camx, v1 = py - camy, v2 = pz - camz;
         vf len = VSQRT(v0 * v0 + v1 * v1 + v2 * v2);
         vf d0 = v0 / len, d1 = v1 / len, d2 = v2 / len;
-        x = d0; y = d1; z = d2;
+        vf x = d0, y = d1, z = d2;
         vf ddx[3], ddy[3], ddz[3];
-        vf b[(SH_DEGREE + 1) * (SH_DEGREE + 1)];
+        vf b[SH_COEFFS];
         b[0] = (vf)(SH_C0);
 #if SH_DEGREE > 1
-        xx = x * x; yy = y * y; zz = z * z; xy = x * y; yz = y * z; xz = x * z;
+        vf xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
 #endif
 #if SH_DEGREE > 0
         b[1] = -SH_C1 * y; b[2] = SH_C1 * z; b[3] = -SH_C1 * x;
@@ -329,7 +164,7 @@ __kernel void project_bwd(
 #endif
         }
 #if GRAD_SH
-        for (int k = 0; k < NB; ++k)
+        for (int k = 0; k < SH_COEFFS; ++k)
             for (int c = 0; c < 3; ++c)
                 scatter(live ? b[k] * g[c] : zero, dshs, SH_STRIDE * 3, 3 * k + c, i0, n);
 #endif

@@ -199,10 +199,11 @@ def test_project(oclgrind, case, layout):
 
 
 @pytest.mark.parametrize("case", ["aniso_sh3", "iso_rgb", "cov3d_rgb", "axis_rgb"])
-def test_project_backward_lanes(oclgrind, case, monkeypatch):
-    """project_bwd.cl's 16 lanes and its one-Gaussian form: the partly filled last
-    work-item (n = 403) reads and writes nothing past the buffers; the same bits."""
-    oclgrind.run(stages.test_project_backward_lanes_give_the_same_bits, case, monkeypatch)
+def test_project_lanes(oclgrind, case, monkeypatch):
+    """project_fwd's and project_bwd's 16 lanes and their one-Gaussian form: the partly
+    filled last work-item (n = 403) reads and writes nothing past the buffers; the same
+    bits."""
+    oclgrind.run(stages.test_project_lanes_give_the_same_bits, case, monkeypatch)
 
 
 def test_project_cases_cover_every_cov_mode():

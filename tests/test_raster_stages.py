@@ -82,21 +82,23 @@ def test_project_matches_reference(case):
 
 
 @pytest.mark.parametrize("case", list(PROJ_CASES))
-def test_project_backward_lanes_give_the_same_bits(case, monkeypatch):
-    """kernels/project_bwd.cl takes 16 Gaussians per work-item on a CPU device and one
-    elsewhere, lane by lane the same expressions: every gradient bit for bit the same,
-    the partly filled last work-item (n = 403) and culled Gaussians included."""
+def test_project_lanes_give_the_same_bits(case, monkeypatch):
+    """project_fwd and project_bwd take 16 Gaussians per work-item on a CPU device and one
+    elsewhere, lane by lane the same expressions (kernels/project_math.h): every output and
+    gradient bit for bit the same, the partly filled last work-item (n = 403) and culled
+    Gaussians included."""
     kw = PROJ_CASES[case]
     settings = camera(sh_degree=kw.get("sh_degree") or 0)
     scene = as_dtype(random_scene(n=403, seed=5, **kw), torch.float32)
     scene["means3D"][::7] = settings.campos.float()  # at the eye: culled (depth < near)
     rt = get_runtime()
-    grads = {}
+    grads, outs = {}, {}
     for cpu in (True, False):
         monkeypatch.setattr(rt, "is_cpu", cpu)
         ins = [t.clone().requires_grad_() if t is not None else None
                for t in _proj_inputs(scene)]
-        m, c, _, radii, _, rgb = CL.project(*ins, settings)
+        outs[cpu] = CL.project(*ins, settings)
+        m, c, _, radii, _, rgb = outs[cpu]
         g = torch.Generator().manual_seed(11)
         loss = (m * torch.randn(m.shape, generator=g)).sum() \
             + (c * torch.randn(c.shape, generator=g)).sum()
@@ -105,6 +107,8 @@ def test_project_backward_lanes_give_the_same_bits(case, monkeypatch):
         loss.backward()
         grads[cpu] = [t.grad for t in ins if t is not None]
     assert 0 < int((radii == 0).sum()) < 403  # some culled, most not
+    for a, b in zip(outs[True], outs[False], strict=True):
+        assert torch.equal(a.detach().view(torch.int32), b.detach().view(torch.int32))
     for a, b in zip(grads[True], grads[False], strict=True):
         assert a.abs().max() > 0
         assert torch.equal(a.view(torch.int32), b.view(torch.int32))

@@ -41,6 +41,17 @@ def _opt(tr: Transfer, t):
     return tr.input(t.detach()) if t is not None else tr.rt.dummy
 
 
+def _lanes_launch(rt, n: int):
+    """(GLANES, global size, local size) of project_fwd / project_bwd for n Gaussians.
+
+    A CPU device takes 16 Gaussians per work-item on its SIMD lanes (kernels/
+    project_math.h), in groups of 16: PoCL keeps each item's private arrays (SH-3: ~5 KB)
+    for the whole group on its thread's stack. A GPU takes one per work-item."""
+    if rt.is_cpu:
+        return 16, (round_up(-(-n // 16), 16),), (16,)
+    return 1, (n,), None
+
+
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
@@ -57,8 +68,9 @@ class _Project(torch.autograd.Function):
         if n:
             gx, gy = settings.grid
             with Transfer(rt) as tr:
-                k = rt.kernel("project", "project_fwd", var)
-                tr.launch("project", k, (n,), None, i32(n), tr.input(means3d.detach()),
+                lanes, gsize, lsize = _lanes_launch(rt, n)
+                k = rt.kernel("project", "project_fwd", dict(var, GLANES=lanes))
+                tr.launch("project", k, gsize, lsize, i32(n), tr.input(means3d.detach()),
                           _opt(tr, scales), _opt(tr, rotations), _opt(tr, cov3d),
                           _opt(tr, shs), *_camera_args(tr, settings), i32(gx), i32(gy),
                           tr.output(means2d), tr.output(conics), tr.output(depths),
@@ -100,17 +112,9 @@ class _Project(torch.autograd.Function):
             def out(t):
                 return tr.output(t) if t is not None else rt.dummy
 
-            # A CPU device takes 16 Gaussians per work-item on its SIMD lanes
-            # (project_bwd.cl), in small groups: PoCL keeps each item's private arrays
-            # (SH-3: ~5 KB) for the whole group on its thread's stack.
-            if rt.is_cpu:
-                lanes, group = 16, 16
-            else:
-                lanes, group = 1, None
+            lanes, gsize, lsize = _lanes_launch(rt, n)
             k = rt.kernel("project_bwd", "project_bwd", dict(var, GLANES=lanes))
-            items = -(-n // lanes)
-            gsize = (round_up(items, group) if group else items,)
-            tr.launch("backward", k, gsize, (group,) if group else None, i32(n), tr.input(means3d.detach()),
+            tr.launch("backward", k, gsize, lsize, i32(n), tr.input(means3d.detach()),
                       _opt(tr, scales), _opt(tr, rotations), _opt(tr, cov3d), _opt(tr, shs),
                       *_camera_args(tr, s), tr.input(radii), tr.input(g_means2d),
                       tr.input(g_conics), tr.input(g_rgb) if shs is not None else rt.dummy,
