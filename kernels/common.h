@@ -364,9 +364,12 @@ INLINE int16 splat_row_bits16(__global const float *rec, int x0, int py0)
  * out-of-line call on some CPU runtimes, and a call makes every live vector register be
  * saved and restored around it, in the blend's innermost loop. Inputs below -87 (results
  * below 1.6e-38, far under the 1/255 cut) are clamped. Both blend passes use this one
- * function, so they agree bit for bit. */
+ * function, so they agree bit for bit. Contraction is on in here only: the reduction and
+ * Horner steps a * b + c become fused multiply-adds where the device has them (about a
+ * tenth of each blend pass on this CPU), the same in every kernel that inlines it. */
 inline float16 exp16(float16 x)
 {
+#pragma OPENCL FP_CONTRACT ON
     const float16 magic = (float16)(12582912.0f);          /* 1.5 * 2^23: round to int */
     x = sel16(x, (float16)(-87.0f), x < -87.0f);
     float16 nm = x * 1.44269504088896341f + magic;

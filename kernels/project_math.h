@@ -6,7 +6,7 @@
  * these kernels on its SIMD lanes: clang's SLP pass pairs the x and y arithmetic into short
  * vectors before PoCL builds the work-group loop, and a loop holding vector values is not
  * vectorised. Each lane does what a one-Gaussian work-item does, as the same expressions
- * (the same products contract to the same fused multiply-adds), so every GLANES gives the
+ * (contraction is off, common.h: every operation rounds as written), so every GLANES gives the
  * same bits. Lanes past n compute on a copy of Gaussian n - 1 and store nothing.
  *
  * Variants (-D): COV_MODE (0 anisotropic, 1 isotropic, 2 precomputed, 3 axis-aligned: three
