@@ -17,6 +17,9 @@ from gavatar_cl.cl import timing
 from gavatar_cl.cl.device import Runtime
 from gavatar_cl.cl.staging import is_host, to_host
 
+#: Work-items per group of ``Transfer.launch_items``.
+ITEM_GROUP = 256
+
 
 class Transfer:
     """Scope of one op call: bridges tensors, launches kernels, syncs outputs on exit.
@@ -107,6 +110,18 @@ class Transfer:
                     None if lsize is None else tuple(int(v) for v in lsize), *args)
         timing.note(stage, ev)
         return ev
+
+    def launch_items(self, stage: str, kernel: cl.Kernel, count: int, *args) -> cl.Event:
+        """``launch`` over ``count`` work-items (1D) in groups of ITEM_GROUP (within the
+        device's limit), the global size rounded up: the kernel returns for ids >= count.
+
+        The size is fixed because a runtime left to choose takes a local size that divides
+        the global one, and PoCL compiles a work-group function for each local size it
+        meets: with sizes that change every frame (visible Gaussians, intersections) that
+        was a compile of 40-80 ms inside a frame, and groups of one item for a prime count.
+        """
+        ls = max(1, min(ITEM_GROUP, self.rt.max_work_group_size))
+        return self.launch(stage, kernel, (round_up(count, ls),), (ls,), *args)
 
 
 def _np_dtype(t: torch.Tensor):

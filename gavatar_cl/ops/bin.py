@@ -46,35 +46,35 @@ def bin_gaussians(means2d: torch.Tensor, radii: torch.Tensor, depths: torch.Tens
             offsets = b_slot_off  # Gaussian order: the emission offsets are the slots
             exclusive_scan(tr, b_tiles, offsets, n)
             keys, vals = rt.alloc(8 * m), rt.alloc(4 * m)
-            tr.launch("bin", rt.kernel("bin", "emit_keys64"), (n,), None, i32(n), offsets,
+            tr.launch_items("bin", rt.kernel("bin", "emit_keys64"), n, i32(n), offsets,
                       b_tiles, b_m2d, b_radii, b_depth, i32(gx), i32(gy), keys, vals,
                       isect_gid)
             keys, vals = sort_pairs(tr, keys, vals, m, 32 + settings.tile_bits, key64=True)
             ranges_k = rt.kernel("bin", "tile_ranges", {"KEY64": 1})
         else:
             flags, pos = rt.alloc(4 * n), rt.alloc(4 * n)
-            tr.launch("bin", rt.kernel("bin", "mark_visible"), (n,), None, i32(n), b_tiles,
+            tr.launch_items("bin", rt.kernel("bin", "mark_visible"), n, i32(n), b_tiles,
                       flags)
             exclusive_scan(tr, flags, pos, n)
             dkeys, ids = rt.alloc(4 * v), rt.alloc(4 * v)
-            tr.launch("bin", rt.kernel("bin", "compact_depth"), (n,), None, i32(n), b_tiles,
+            tr.launch_items("bin", rt.kernel("bin", "compact_depth"), n, i32(n), b_tiles,
                       pos, b_depth, dkeys, ids)
             # positive floats: the sign bit is always 0, so 31 bits order the depths. Their
             # top bits (the exponent) take few values in a scene: plain LSD, not buckets.
             dkeys, ids = sort_pairs(tr, dkeys, ids, v, 31, key64=False, split=False)
             counts, offs = rt.alloc(4 * v), rt.alloc(4 * v)
-            tr.launch("bin", rt.kernel("bin", "gather_counts"), (v,), None, i32(v), ids,
+            tr.launch_items("bin", rt.kernel("bin", "gather_counts"), v, i32(v), ids,
                       b_tiles, counts)
             exclusive_scan(tr, counts, offs, v)
             keys, vals = rt.alloc(4 * m), rt.alloc(4 * m)
-            tr.launch("bin", rt.kernel("bin", "emit_tiles"), (v,), None, i32(v), ids, offs,
+            tr.launch_items("bin", rt.kernel("bin", "emit_tiles"), v, i32(v), ids, offs,
                       b_m2d, b_radii, i32(gx), i32(gy), keys, vals, isect_gid, b_slot_off)
             if settings.tile_bits:
                 keys, vals = sort_pairs(tr, keys, vals, m, settings.tile_bits, key64=False)
             ranges_k = rt.kernel("bin", "tile_ranges")
         b_ranges = tr.output(ranges)
         b_slots = tr.output(slots)
-        tr.launch("bin", ranges_k, (m,), None, i32(m), keys, vals, isect_gid, tr.output(gid),
+        tr.launch_items("bin", ranges_k, m, i32(m), keys, vals, isect_gid, tr.output(gid),
                   b_ranges)
         cl.enqueue_copy(rt.queue, b_slots, vals, byte_count=4 * m)
     return out

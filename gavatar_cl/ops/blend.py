@@ -49,11 +49,11 @@ def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
     if n and m:
         recs = rt.alloc(4 * REC * n)
         k = rt.kernel("blend_fwd", "pack_splats", {"FIXED_OPACITY": int(fixed is not None)})
-        tr.launch("blend", k, (n,), None, i32(n), tr.input(means2d.detach()),
+        tr.launch_items("blend", k, n, i32(n), tr.input(means2d.detach()),
                   tr.input(conics.detach()),
                   rt.dummy if fixed is not None else tr.input(opacities.detach()),
                   f32(fixed or 0.0), tr.input(colors.detach()), recs)
-        tr.launch("blend", rt.kernel("blend_fwd", "gather_recs"), (m,), None, i32(m),
+        tr.launch_items("blend", rt.kernel("blend_fwd", "gather_recs"), m, i32(m),
                   tr.input(binning.gid), recs, out)
     return out
 
@@ -132,7 +132,7 @@ class _Blend(torch.autograd.Function):
                       tr.input(final_T), tr.input(n_contrib),
                       tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),
                       tr.input(b.slots), slot_grads)
-            tr.launch("backward", rt.kernel("blend_bwd", "reduce_slots", var), (n,), None,
+            tr.launch_items("backward", rt.kernel("blend_bwd", "reduce_slots", var), n,
                       i32(n), tr.input(b.slot_offset), tr.input(b.tiles), slot_grads,
                       tr.output(flat))
         return (d_m2d if need[0] else None, d_con if need[1] else None,
