@@ -13,22 +13,26 @@
  * operations as the interior, and every VEC gives the same bits. A work-item takes RUN
  * such vectors along its row: a whole row on a CPU (one dispatch per row, local (1,1,1)),
  * one on a GPU (work-groups of up to 256 from the device's limits). XV = ceil(W / VEC).
+ * The horizontal passes first copy the work-item's stretch of the row, zero-padded, to
+ * private memory (pad_row): the taps then read it unaligned, with no border test.
  *
  * ssim_hpass       global (XV / RUN, H, P), any local size.
  *   in : a[P,H,W], b[P,H,W], w[WIN] (the normalised 1D window)
  *   out: h[5,P,H,W]: the horizontal pass of a, b, a*a, b*b, a*b
  * ssim_vpass       global (XV / RUN, H, P), any local size.
- *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W))
- *   out: m[P,H,W] (the SSIM map); with COEF, coef[4,P,H,W]: d(mean SSIM)/d of
- *        mu_a, mu_b, E[a a] (= that of E[b b]) and E[a b] at each pixel
- * ssim_rowsum      global (H, P), any local size: rows[P,H] = sum over x of m, in order;
+ *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W)); with ROWS also a, b
+ *   out: m[P,H,W] (the SSIM map; not with ROWS); with COEF, coef[4,P,H,W]: d(mean
+ *        SSIM)/d of mu_a, mu_b, E[a a] (= that of E[b b]) and E[a b] at each pixel; with
+ *        ROWS (only where a work-item covers its whole row: RUN * VEC >= W, global size 1
+ *        in x) the row sums as ssim_rowsum writes them, from the map's values in registers.
+ * ssim_rowsum      global (H, P), any local size (the layouts without ROWS):
+ *   rows[P*H] = sum over x of m, in order;
  *   with STATS (training's photometric loss: one pass over a and b for all its terms) also
  *   rows[P*H + ...] = sum of |a - b| and rows[2*P*H + ...] = sum of (clamp(a, 0, 1) - b)^2
  *   over the row: 8 lanes (every 8th pixel each, in order), the lanes pairwise, then the
- *   last W % 8 pixels in order. in: m[P,H,W], a, b (read only with STATS).
- * ssim_mean        global (B), any local size: out[B] = sum of the C*H row sums * inv_count;
- *   with STATS also out[B + b] and out[2B + b]: the image's sums of the other two (no
- *   scaling), over its rows in order.
+ *   last W % 8 pixels in order (row_stats). in: m[P,H,W], a, b (read only with STATS).
+ *   The host (gavatar_cl/ops/ssim.py) then sums each image's C*H row sums in row order in
+ *   float32 and scales the SSIM's by inv_count: out[B] (and the two sums per image).
  * ssim_hpass_grad  global (XV / RUN, H, P): hc[4,P,H,W] = the horizontal pass of coef (the window
  *   is symmetric, so the transposed filter is the filter; zero padding again).
  * ssim_vpass_grad  global (XV / RUN, H, P): da = g[b] (V mu_a + 2 a V E + b V Eab), with GRAD_B
@@ -39,9 +43,12 @@
  *        w, C (planes per image); out: da, db.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
- * GRAD_B, STATS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
- * accesses instead of out-of-line builtins, the same bits). What limits it: each pass writes 4..5 maps that the next
- * reads (~16 MB of traffic a 3x256x256 forward) and the taps' fmas (55 a pixel a pass).
+ * GRAD_B, STATS, ROWS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
+ * accesses instead of out-of-line builtins, the same bits). What limits it on a CPU: the
+ * horizontal passes' unaligned loads (so a*a, b*b and a*b are formed at each tap: forming
+ * them once into private memory, five loads a tap instead of two, measured slower), the
+ * vertical pass's seven divisions a pixel with COEF, and the maps each pass writes for the
+ * next (~16 MB of traffic a 3x256x256 forward and backward).
  */
 
 #ifndef WIN
@@ -58,6 +65,9 @@
 #endif
 #ifndef L1
 #define L1 0
+#endif
+#ifndef ROWS
+#define ROWS 0
 #endif
 #define HALF (WIN / 2)
 #ifndef VEC
@@ -141,21 +151,46 @@ inline void store_row(const floatV v, __global float *p, const int n)
     for (int j = 0; j < n; ++j) p[j] = t[j];
 }
 
+/* A work-item's RUN vectors of a row read the row from x0 - HALF to x0 + SPAN + HALF: a
+ * zero-padded copy of that stretch in PADV vectors of private memory (pad_row), which the
+ * taps then read unaligned. */
+#define SPAN (RUN * VEC)
+#define PADV ((SPAN + 2 * HALF + VEC - 1) / VEC)
+#define PADN (PADV * VEC)
+
+/* out[i] = row[xs - HALF + i] for i in [0, PADN), 0 outside [0, W): zeros, then the row's
+ * part in vectors and its last W % VEC pixels one by one */
+inline void pad_row(__global const float *row, const int xs, const int W, float *out)
+{
+    for (int i = 0; i < PADV; ++i) VSTORE((floatV)(0.f), i, out);
+    const int lo = (xs - HALF > 0 ? xs - HALF : 0);
+    const int hi = (xs - HALF + PADN < W ? xs - HALF + PADN : W);
+    int x = lo;
+    for (; x + VEC <= hi; x += VEC) VSTORE(VLOAD_G(0, row + x), 0, out + x - xs + HALF);
+    for (; x < hi; ++x) out[x - xs + HALF] = row[x];
+}
+
 __kernel void ssim_hpass(const int W, const int H, __global const float *a,
                          __global const float *b, __constant float *w, __global float *h)
 {
     const int y = get_global_id(1), p = get_global_id(2);
-    if (y >= H) return;
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    const size_t np = plane * get_global_size(2);
+    /* the inputs and their products, each once a pixel (the taps' operands: the same bits
+     * as forming them at every tap) */
+    float pa[PADN], pb[PADN];
+    pad_row(a + off, xs, W, pa);
+    pad_row(b + off, xs, W, pb);
     for (int v = 0; v < RUN; ++v) {
-        const int x0 = (get_global_id(0) * RUN + v) * VEC;
-        if (x0 >= W) return;
-        const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-        const size_t np = plane * get_global_size(2);
+        const int x0 = xs + v * VEC;
+        if (x0 >= W) break;
         floatV sa = 0.f, sb = 0.f, saa = 0.f, sbb = 0.f, sab = 0.f;
         for (int k = 0; k < WIN; ++k) {
-            const floatV va = load_row(a + off, x0 + k - HALF, W);
-            const floatV vb = load_row(b + off, x0 + k - HALF, W);
+            const int j = v * VEC + k;       /* pixel x0 + k - HALF */
             const floatV wk = (floatV)(w[k]);
+            const floatV va = VLOAD(0, pa + j), vb = VLOAD(0, pb + j);
             sa = FMA(wk, va, sa);
             sb = FMA(wk, vb, sb);
             saa = FMA(wk, va * va, saa);
@@ -172,17 +207,58 @@ __kernel void ssim_hpass(const int W, const int H, __global const float *a,
     }
 }
 
+/* the photometric sums run in 8 lanes whatever VEC (the same bits in both layouts) */
+#if CLANG_BUILTINS
+typedef float float8_u __attribute__((ext_vector_type(8), aligned(4)));
+#define LOAD8(p) (*(__global const float8_u *)(p))
+#else
+#define LOAD8(p) vload8(0, p)
+#endif
+#define SUM8(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
+/* |x| from its bits (PoCL's fabs is out of line too) */
+#define ABS8(v) as_float8(as_int8(v) & 0x7fffffff)
+#define ABS1(v) as_float(as_int(v) & 0x7fffffff)
+
+/* a row's sums of |a - b| (.x) and of (clamp(a, 0, 1) - b)^2 (.y): 8 lanes (every 8th
+ * pixel each, in order), the lanes pairwise, then the last W % 8 pixels in order */
+inline float2 row_stats(__global const float *ra, __global const float *rb, const int W)
+{
+    float8 l1 = 0.f, se = 0.f;
+    int x = 0;
+    for (; x + 8 <= W; x += 8) {
+        const float8 va = LOAD8(ra + x), vb = LOAD8(rb + x);
+        const float8 d = va - vb;
+        const float8 c = (va < 0.f ? 0.f : (va > 1.f ? 1.f : va)) - vb;
+        l1 += ABS8(d);
+        se += c * c;
+    }
+    float t = 0.f, u = 0.f;
+    for (; x < W; ++x) {
+        const float d = ra[x] - rb[x];
+        const float c = (ra[x] < 0.f ? 0.f : (ra[x] > 1.f ? 1.f : ra[x])) - rb[x];
+        t += ABS1(d);
+        u += c * c;
+    }
+    return (float2)(SUM8(l1) + t, SUM8(se) + u);
+}
+
 __kernel void ssim_vpass(const int W, const int H, __global const float *h,
                          __constant float *w, const float inv_count, __global float *m,
-                         __global float *coef)
+                         __global float *coef, __global const float *a,
+                         __global const float *b, __global float *rows)
 {
     const int y = get_global_id(1), p = get_global_id(2);
-    if (y >= H) return;
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H;
+    const size_t np = plane * get_global_size(2);
+#if ROWS
+    float rs = 0.f;     /* the row's sum of the map, pixel by pixel in order */
+#endif
     for (int v = 0; v < RUN; ++v) {
-        const int x0 = (get_global_id(0) * RUN + v) * VEC;
-        if (x0 >= W) return;
-        const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
-        const size_t np = plane * get_global_size(2);
+        const int x0 = xs + v * VEC;
+        if (x0 >= W) break;
+        const size_t base = (size_t)p * plane + x0;
         const int n = (W - x0 < VEC ? W - x0 : VEC);
         floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
         for (int k = 0; k < WIN; ++k) {
@@ -203,7 +279,22 @@ __kernel void ssim_vpass(const int W, const int H, __global const float *h,
         const floatV den = b1 * b2;
         const floatV s = (a1 * a2) / den;
         const size_t i = base + (size_t)y * W;
+    #if ROWS
+        if (n == VEC) {
+            rs += s.s0; rs += s.s1; rs += s.s2; rs += s.s3;
+            rs += s.s4; rs += s.s5; rs += s.s6; rs += s.s7;
+        #if VEC == 16
+            rs += s.s8; rs += s.s9; rs += s.sa; rs += s.sb;
+            rs += s.sc; rs += s.sd; rs += s.se; rs += s.sf;
+        #endif
+        } else {
+            float t[VEC];
+            VSTORE(s, 0, t);
+            for (int j = 0; j < n; ++j) rs += t[j];
+        }
+    #else
         store_row(s, m + i, n);
+    #endif
     #if COEF
         /* d s / d(mu_a, mu_b, E[aa] = E[bb], E[ab]), times 1 / (C H W) of the mean */
         const floatV r = (1.f / b1 - 1.f / b2) * 2.f * s;
@@ -213,19 +304,18 @@ __kernel void ssim_vpass(const int W, const int H, __global const float *h,
         store_row(inv_count * (2.f * a1 / den), coef + 3 * np + i, n);
     #endif
     }
+#if ROWS
+    const size_t r = (size_t)p * H + y;
+    rows[r] = rs;
+#if STATS
+    const size_t nr = (size_t)get_global_size(2) * H;
+    const float2 st = row_stats(a + r * W, b + r * W, W);
+    rows[nr + r] = st.x;
+    rows[2 * nr + r] = st.y;
+#endif
+#endif
 }
 
-/* the photometric sums run in 8 lanes whatever VEC (the same bits in both layouts) */
-#if CLANG_BUILTINS
-typedef float float8_u __attribute__((ext_vector_type(8), aligned(4)));
-#define LOAD8(p) (*(__global const float8_u *)(p))
-#else
-#define LOAD8(p) vload8(0, p)
-#endif
-#define SUM8(v) ((((v).s0 + (v).s1) + ((v).s2 + (v).s3)) + (((v).s4 + (v).s5) + ((v).s6 + (v).s7)))
-/* |x| from its bits (PoCL's fabs is out of line too) */
-#define ABS8(v) as_float8(as_int8(v) & 0x7fffffff)
-#define ABS1(v) as_float(as_int(v) & 0x7fffffff)
 __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
                           __global const float *a, __global const float *b,
                           __global float *rows)
@@ -239,45 +329,9 @@ __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
     rows[r] = s;
 #if STATS
     const size_t nr = (size_t)get_global_size(1) * H;
-    __global const float *ra = a + r * W, *rb = b + r * W;
-    float8 l1 = 0.f, se = 0.f;
-    int x = 0;
-    for (; x + 8 <= W; x += 8) {
-        const float8 va = LOAD8(ra + x), vb = LOAD8(rb + x);
-        const float8 d = va - vb;
-        const float8 c = (va < 0.f ? 0.f : (va > 1.f ? 1.f : va)) - vb;
-        l1 += ABS8(d);
-        se += c * c;
-    }
-    float t = 0.f, u = 0.f;
-    for (; x < W; ++x) {
-        const float d = ra[x] - rb[x];
-        const float c = (ra[x] < 0.f ? 0.f : (ra[x] > 1.f ? 1.f : ra[x])) - rb[x];
-        t += ABS1(d);
-        u += c * c;
-    }
-    rows[nr + r] = SUM8(l1) + t;
-    rows[2 * nr + r] = SUM8(se) + u;
-#endif
-}
-
-__kernel void ssim_mean(const int rows_per_image, const float inv_count,
-                        __global const float *rows, __global float *out)
-{
-    const int bi = get_global_id(0);
-    __global const float *r = rows + (size_t)bi * rows_per_image;
-    float s = 0.f;
-    for (int k = 0; k < rows_per_image; ++k) s += r[k];
-    out[bi] = s * inv_count;
-#if STATS
-    const size_t nb = get_global_size(0), nr = nb * rows_per_image;
-    float l1 = 0.f, se = 0.f;
-    for (int k = 0; k < rows_per_image; ++k) {
-        l1 += r[nr + k];
-        se += r[2 * nr + k];
-    }
-    out[nb + bi] = l1;
-    out[2 * nb + bi] = se;
+    const float2 st = row_stats(a + r * W, b + r * W, W);
+    rows[nr + r] = st.x;
+    rows[2 * nr + r] = st.y;
 #endif
 }
 
@@ -285,20 +339,26 @@ __kernel void ssim_hpass_grad(const int W, const int H, __global const float *co
                               __constant float *w, __global float *hc)
 {
     const int y = get_global_id(1), p = get_global_id(2);
-    if (y >= H) return;
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    const size_t np = plane * get_global_size(2);
+    float c0[PADN], c1[PADN], c2[PADN], c3[PADN];
+    pad_row(coef + off, xs, W, c0);
+    pad_row(coef + np + off, xs, W, c1);
+    pad_row(coef + 2 * np + off, xs, W, c2);
+    pad_row(coef + 3 * np + off, xs, W, c3);
     for (int v = 0; v < RUN; ++v) {
-        const int x0 = (get_global_id(0) * RUN + v) * VEC;
-        if (x0 >= W) return;
-        const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-        const size_t np = plane * get_global_size(2);
+        const int x0 = xs + v * VEC;
+        if (x0 >= W) break;
         floatV s0 = 0.f, s1 = 0.f, s2 = 0.f, s3 = 0.f;
         for (int k = 0; k < WIN; ++k) {
-            const int xs = x0 + k - HALF;
+            const int j = v * VEC + k;
             const floatV wk = (floatV)(w[k]);
-            s0 = FMA(wk, load_row(coef + off, xs, W), s0);
-            s1 = FMA(wk, load_row(coef + np + off, xs, W), s1);
-            s2 = FMA(wk, load_row(coef + 2 * np + off, xs, W), s2);
-            s3 = FMA(wk, load_row(coef + 3 * np + off, xs, W), s3);
+            s0 = FMA(wk, VLOAD(0, c0 + j), s0);
+            s1 = FMA(wk, VLOAD(0, c1 + j), s1);
+            s2 = FMA(wk, VLOAD(0, c2 + j), s2);
+            s3 = FMA(wk, VLOAD(0, c3 + j), s3);
         }
         const size_t i = off + x0;
         const int n = (W - x0 < VEC ? W - x0 : VEC);

@@ -10,6 +10,9 @@ launches, and the L1 gradient added in the SSIM's backward kernel.
 
 from __future__ import annotations
 
+import weakref
+
+import numpy as np
 import pyopencl as cl
 import torch
 
@@ -31,17 +34,34 @@ def _shape(rt: Runtime, w: int, h: int, p: int):
     """The pixel kernels' launch (x in runs of VEC pixels, y, plane) and defines.
 
     On a CPU one work-item takes a whole row (RUN vectors) in a group of its own: a CPU
-    device pays a dispatch per work-group and does not vectorise across work-items. On a
-    GPU a work-item takes one vector, in groups of up to 256 sized from the device's
+    device pays a dispatch per work-group and does not vectorise across work-items; the
+    vertical pass then also sums its row (``ROWS``: no map written, no row-sum launch). On
+    a GPU a work-item takes one vector, in groups of up to 256 sized from the device's
     limits."""
     if rt.is_cpu:
-        return (1, h, p), (1, 1, 1), {"VEC": VEC_CPU, "RUN": -(-w // VEC_CPU)}
+        return (1, h, p), (1, 1, 1), {"VEC": VEC_CPU, "RUN": -(-w // VEC_CPU), "ROWS": 1}
     xv = -(-w // VEC_GPU)
     limit = min(256, rt.max_work_group_size)
     sizes = rt.device.max_work_item_sizes
     lx = max(1, min(32, xv, limit, int(sizes[0])))
     ly = max(1, min(limit // lx, h, int(sizes[1])))
-    return (round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1), {"VEC": VEC_GPU, "RUN": 1}
+    return ((round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1),
+            {"VEC": VEC_GPU, "RUN": 1, "ROWS": 0})
+
+
+#: The window's device buffer per runtime and window size: built once, not every call.
+_WINDOWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _window(rt: Runtime, window: int) -> cl.Buffer:
+    bufs = _WINDOWS.setdefault(rt, {})
+    buf = bufs.get(window)
+    if buf is None:
+        w = gauss_window(window).numpy()
+        buf = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                        hostbuf=w)
+        bufs[window] = buf
+    return buf
 
 
 def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: bool):
@@ -52,27 +72,33 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
     bsz, c, h, w = a.shape
     p = bsz * c
     inv = f32(1.0 / (c * h * w))
-    out = torch.empty((3, bsz) if stats else (bsz,))
-    wts = rt.alloc(4 * window)
-    cl.enqueue_copy(rt.queue, wts, gauss_window(window).numpy())
+    terms = 3 if stats else 1
+    rows = torch.empty(terms, p * h)
+    wts = _window(rt, window)
     gs, ls, layout = _shape(rt, w, h, p)
     var = {"WIN": window, "COEF": int(grad), "STATS": int(stats), **layout}
     with Transfer(rt) as tr:
         ba, bb = tr.input(a.detach()), tr.input(b.detach())
         hbuf = rt.alloc(4 * 5 * p * h * w)
-        mbuf = rt.alloc(4 * p * h * w)
+        # the map only where a separate launch sums its rows
+        mbuf = rt.dummy if layout["ROWS"] else rt.alloc(4 * p * h * w)
         coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
-        rows = rt.alloc(4 * (3 if stats else 1) * p * h)
+        rbuf = tr.output(rows)
         tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
                   ba, bb, wts, hbuf)
         tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
-                  hbuf, wts, inv, mbuf, coef)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
-                  i32(h), mbuf, ba, bb, rows)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_mean", var), (bsz,), None, i32(c * h),
-                  inv, rows, tr.output(out))
+                  hbuf, wts, inv, mbuf, coef, ba, bb, rbuf)
+        if not layout["ROWS"]:
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
+                      i32(h), mbuf, ba, bb, rbuf)
+    # Each image's C*H row sums in row order, in float32 (add.accumulate adds one term
+    # at a time), then the SSIM's times 1 / (C H W): the order ssim.cl's header gives. On
+    # the host: a launch for 3 x B sums of a few hundred terms costs more than the sums.
+    sums = np.add.accumulate(rows.numpy().reshape(terms, bsz, c * h), axis=2)[..., -1]
+    sums[0] *= inv
+    out = torch.from_numpy(np.ascontiguousarray(sums))
     # coef: a pooled device buffer, back to the pool when the autograd context goes
-    return out, (coef if grad else None), wts
+    return (out if stats else out[0]), (coef if grad else None), wts
 
 
 def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
