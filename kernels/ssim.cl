@@ -20,17 +20,21 @@
  *   in : a[P,H,W], b[P,H,W], w[WIN] (the normalised 1D window)
  *   out: h[5,P,H,W]: the horizontal pass of a, b, a*a, b*b, a*b
  * ssim_vpass       global (XV / RUN, H, P), any local size.
- *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W)); with ROWS also a, b
- *   out: m[P,H,W] (the SSIM map; not with ROWS); with COEF, coef[4,P,H,W]: d(mean
- *        SSIM)/d of mu_a, mu_b, E[a a] (= that of E[b b]) and E[a b] at each pixel; with
- *        ROWS (only where a work-item covers its whole row: RUN * VEC >= W, global size 1
- *        in x) the row sums as ssim_rowsum writes them, from the map's values in registers.
- * ssim_rowsum      global (H, P), any local size (the layouts without ROWS):
- *   rows[P*H] = sum over x of m, in order;
+ *   in : h[5,P,H,W], w[WIN], inv_count (1 / (C H W))
+ *   out: m[P,H,W] (the SSIM map); with COEF, coef[4,P,H,W]: d(mean SSIM)/d of mu_a, mu_b,
+ *        E[a a] (= that of E[b b]) and E[a b] at each pixel
+ * ssim_rowsum      global (H, P), any local size: rows[P*H] = sum over x of m, in order;
  *   with STATS (training's photometric loss: one pass over a and b for all its terms) also
  *   rows[P*H + ...] = sum of |a - b| and rows[2*P*H + ...] = sum of (clamp(a, 0, 1) - b)^2
  *   over the row: 8 lanes (every 8th pixel each, in order), the lanes pairwise, then the
  *   last W % 8 pixels in order (row_stats). in: m[P,H,W], a, b (read only with STATS).
+ * ssim_forward_rows  global (NB, P), any local size; the CPU layout only (RUN * VEC >= W: a
+ *   work-item passes whole rows): the three above in one launch. Work-item (band, p) takes
+ *   rows [band * band_rows, + band_rows) of plane p: the horizontal pass of each row it
+ *   needs (its own and HALF either side) into its slice of ring[NB*P][5][WIN][W] (row yy at
+ *   yy % WIN, the last WIN rows: in L2, no map written and read back), then for each row
+ *   the vertical pass, coef and rows as those kernels write them. The same operations per
+ *   pixel and sums in the same order: the same bits. in: a, b, w, inv_count, band_rows.
  *   The host (gavatar_cl/ops/ssim.py) then sums each image's C*H row sums in row order in
  *   float32 and scales the SSIM's by inv_count: out[B] (and the two sums per image).
  * ssim_hpass_grad  global (XV / RUN, H, P): hc[4,P,H,W] = the horizontal pass of coef (the window
@@ -43,12 +47,13 @@
  *        w, C (planes per image); out: da, db.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
- * GRAD_B, STATS, ROWS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
+ * GRAD_B, STATS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
  * accesses instead of out-of-line builtins, the same bits). What limits it on a CPU: the
  * horizontal passes' unaligned loads (so a*a, b*b and a*b are formed at each tap: forming
  * them once into private memory, five loads a tap instead of two, measured slower), the
  * vertical pass's seven divisions a pixel with COEF, and the maps each pass writes for the
- * next (~16 MB of traffic a 3x256x256 forward and backward).
+ * next (~16 MB of traffic a 3x256x256 forward and backward; the CPU's forward keeps its
+ * horizontal rows in a ring instead).
  */
 
 #ifndef WIN
@@ -65,9 +70,6 @@
 #endif
 #ifndef L1
 #define L1 0
-#endif
-#ifndef ROWS
-#define ROWS 0
 #endif
 #define HALF (WIN / 2)
 #ifndef VEC
@@ -170,19 +172,16 @@ inline void pad_row(__global const float *row, const int xs, const int W, float 
     for (; x < hi; ++x) out[x - xs + HALF] = row[x];
 }
 
-__kernel void ssim_hpass(const int W, const int H, __global const float *a,
-                         __global const float *b, __constant float *w, __global float *h)
+/* The horizontal pass of a row's a and b from x = xs (RUN vectors): the 5 maps' values to
+ * out + x + k * mstride, k = 0..4 (a, b, a*a, b*b, a*b). */
+inline void hpass_row(__global const float *ra, __global const float *rb, const int W,
+                      const int xs, __constant float *w, __global float *out,
+                      const size_t mstride)
 {
-    const int y = get_global_id(1), p = get_global_id(2);
-    const int xs = get_global_id(0) * SPAN;
-    if (y >= H || xs >= W) return;
-    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-    const size_t np = plane * get_global_size(2);
-    /* the inputs and their products, each once a pixel (the taps' operands: the same bits
-     * as forming them at every tap) */
+    /* a*a, b*b and a*b are formed at each tap (the same bits as once a pixel) */
     float pa[PADN], pb[PADN];
-    pad_row(a + off, xs, W, pa);
-    pad_row(b + off, xs, W, pb);
+    pad_row(ra, xs, W, pa);
+    pad_row(rb, xs, W, pb);
     for (int v = 0; v < RUN; ++v) {
         const int x0 = xs + v * VEC;
         if (x0 >= W) break;
@@ -197,14 +196,94 @@ __kernel void ssim_hpass(const int W, const int H, __global const float *a,
             sbb = FMA(wk, vb * vb, sbb);
             sab = FMA(wk, va * vb, sab);
         }
-        const size_t i = off + x0;
         const int n = (W - x0 < VEC ? W - x0 : VEC);
-        store_row(sa, h + i, n);
-        store_row(sb, h + np + i, n);
-        store_row(saa, h + 2 * np + i, n);
-        store_row(sbb, h + 3 * np + i, n);
-        store_row(sab, h + 4 * np + i, n);
+        store_row(sa, out + x0, n);
+        store_row(sb, out + mstride + x0, n);
+        store_row(saa, out + 2 * mstride + x0, n);
+        store_row(sbb, out + 3 * mstride + x0, n);
+        store_row(sab, out + 4 * mstride + x0, n);
     }
+}
+
+__kernel void ssim_hpass(const int W, const int H, __global const float *a,
+                         __global const float *b, __constant float *w, __global float *h)
+{
+    const int y = get_global_id(1), p = get_global_id(2);
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    hpass_row(a + off, b + off, W, xs, w, h + off, plane * get_global_size(2));
+}
+
+/* The vertical pass and the SSIM of row y from x = xs (RUN vectors), from the horizontal
+ * pass's rows: map k's row yy at hp + k * mstride + (ring ? yy % WIN : yy) * W. The map to
+ * mrow + x where store_map, with COEF the coefficients to crow + x + k * np. Returns the
+ * row's sum of the map, pixel by pixel in order (callers that do not use it drop it). */
+inline float vpass_row(__global const float *hp, const size_t mstride, const int ring,
+                       const int W, const int H, const int y, const int xs,
+                       __constant float *w, const float inv_count, const int store_map,
+                       __global float *mrow, __global float *crow, const size_t np)
+{
+    float rs = 0.f;
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = xs + v * VEC;
+        if (x0 >= W) break;
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
+        floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const int yy = y + k - HALF;
+            if (yy < 0 || yy >= H) continue;      /* zero padding (the same for all lanes) */
+            __global const float *r = hp + (size_t)(ring ? yy % WIN : yy) * W + x0;
+            const floatV wk = (floatV)(w[k]);
+            mu_a = FMA(wk, load_row(r, 0, n), mu_a);
+            mu_b = FMA(wk, load_row(r + mstride, 0, n), mu_b);
+            eaa = FMA(wk, load_row(r + 2 * mstride, 0, n), eaa);
+            ebb = FMA(wk, load_row(r + 3 * mstride, 0, n), ebb);
+            eab = FMA(wk, load_row(r + 4 * mstride, 0, n), eab);
+        }
+        const floatV a1 = 2.f * mu_a * mu_b + SSIM_C1;
+        const floatV a2 = 2.f * (eab - mu_a * mu_b) + SSIM_C2;
+        const floatV b1 = mu_a * mu_a + mu_b * mu_b + SSIM_C1;
+        const floatV b2 = (eaa - mu_a * mu_a) + (ebb - mu_b * mu_b) + SSIM_C2;
+        const floatV den = b1 * b2;
+        const floatV s = (a1 * a2) / den;
+        if (store_map) store_row(s, mrow + x0, n);
+        if (n == VEC) {
+            rs += s.s0; rs += s.s1; rs += s.s2; rs += s.s3;
+            rs += s.s4; rs += s.s5; rs += s.s6; rs += s.s7;
+        #if VEC == 16
+            rs += s.s8; rs += s.s9; rs += s.sa; rs += s.sb;
+            rs += s.sc; rs += s.sd; rs += s.se; rs += s.sf;
+        #endif
+        } else {
+            float t[VEC];
+            VSTORE(s, 0, t);
+            for (int j = 0; j < n; ++j) rs += t[j];
+        }
+    #if COEF
+        /* d s / d(mu_a, mu_b, E[aa] = E[bb], E[ab]), times 1 / (C H W) of the mean */
+        const floatV q = (1.f / b1 - 1.f / b2) * 2.f * s;
+        __global float *c = crow + x0;
+        store_row(inv_count * (2.f * mu_b * (a2 - a1) / den - mu_a * q), c, n);
+        store_row(inv_count * (2.f * mu_a * (a2 - a1) / den - mu_b * q), c + np, n);
+        store_row(inv_count * (-s / b2), c + 2 * np, n);
+        store_row(inv_count * (2.f * a1 / den), c + 3 * np, n);
+    #endif
+    }
+    return rs;
+}
+
+__kernel void ssim_vpass(const int W, const int H, __global const float *h,
+                         __constant float *w, const float inv_count, __global float *m,
+                         __global float *coef)
+{
+    const int y = get_global_id(1), p = get_global_id(2);
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    const size_t np = plane * get_global_size(2);
+    vpass_row(h + (size_t)p * plane, np, 0, W, H, y, xs, w, inv_count, 1, m + off,
+              coef + off, np);
 }
 
 /* the photometric sums run in 8 lanes whatever VEC (the same bits in both layouts) */
@@ -242,78 +321,48 @@ inline float2 row_stats(__global const float *ra, __global const float *rb, cons
     return (float2)(SUM8(l1) + t, SUM8(se) + u);
 }
 
-__kernel void ssim_vpass(const int W, const int H, __global const float *h,
-                         __constant float *w, const float inv_count, __global float *m,
-                         __global float *coef, __global const float *a,
-                         __global const float *b, __global float *rows)
+/* row r's sums: the map's rs, with STATS those of a and b (row_stats); nr = P * H */
+inline void put_rows(__global float *rows, const size_t r, const size_t nr, const float rs,
+                     __global const float *a, __global const float *b, const int W)
 {
-    const int y = get_global_id(1), p = get_global_id(2);
-    const int xs = get_global_id(0) * SPAN;
-    if (y >= H || xs >= W) return;
-    const size_t plane = (size_t)W * H;
-    const size_t np = plane * get_global_size(2);
-#if ROWS
-    float rs = 0.f;     /* the row's sum of the map, pixel by pixel in order */
-#endif
-    for (int v = 0; v < RUN; ++v) {
-        const int x0 = xs + v * VEC;
-        if (x0 >= W) break;
-        const size_t base = (size_t)p * plane + x0;
-        const int n = (W - x0 < VEC ? W - x0 : VEC);
-        floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
-        for (int k = 0; k < WIN; ++k) {
-            const int yy = y + k - HALF;
-            if (yy < 0 || yy >= H) continue;      /* zero padding (the same for all lanes) */
-            const size_t j = base + (size_t)yy * W;
-            const floatV wk = (floatV)(w[k]);
-            mu_a = FMA(wk, load_row(h + j, 0, n), mu_a);
-            mu_b = FMA(wk, load_row(h + np + j, 0, n), mu_b);
-            eaa = FMA(wk, load_row(h + 2 * np + j, 0, n), eaa);
-            ebb = FMA(wk, load_row(h + 3 * np + j, 0, n), ebb);
-            eab = FMA(wk, load_row(h + 4 * np + j, 0, n), eab);
-        }
-        const floatV a1 = 2.f * mu_a * mu_b + SSIM_C1;
-        const floatV a2 = 2.f * (eab - mu_a * mu_b) + SSIM_C2;
-        const floatV b1 = mu_a * mu_a + mu_b * mu_b + SSIM_C1;
-        const floatV b2 = (eaa - mu_a * mu_a) + (ebb - mu_b * mu_b) + SSIM_C2;
-        const floatV den = b1 * b2;
-        const floatV s = (a1 * a2) / den;
-        const size_t i = base + (size_t)y * W;
-    #if ROWS
-        if (n == VEC) {
-            rs += s.s0; rs += s.s1; rs += s.s2; rs += s.s3;
-            rs += s.s4; rs += s.s5; rs += s.s6; rs += s.s7;
-        #if VEC == 16
-            rs += s.s8; rs += s.s9; rs += s.sa; rs += s.sb;
-            rs += s.sc; rs += s.sd; rs += s.se; rs += s.sf;
-        #endif
-        } else {
-            float t[VEC];
-            VSTORE(s, 0, t);
-            for (int j = 0; j < n; ++j) rs += t[j];
-        }
-    #else
-        store_row(s, m + i, n);
-    #endif
-    #if COEF
-        /* d s / d(mu_a, mu_b, E[aa] = E[bb], E[ab]), times 1 / (C H W) of the mean */
-        const floatV r = (1.f / b1 - 1.f / b2) * 2.f * s;
-        store_row(inv_count * (2.f * mu_b * (a2 - a1) / den - mu_a * r), coef + i, n);
-        store_row(inv_count * (2.f * mu_a * (a2 - a1) / den - mu_b * r), coef + np + i, n);
-        store_row(inv_count * (-s / b2), coef + 2 * np + i, n);
-        store_row(inv_count * (2.f * a1 / den), coef + 3 * np + i, n);
-    #endif
-    }
-#if ROWS
-    const size_t r = (size_t)p * H + y;
     rows[r] = rs;
 #if STATS
-    const size_t nr = (size_t)get_global_size(2) * H;
     const float2 st = row_stats(a + r * W, b + r * W, W);
     rows[nr + r] = st.x;
     rows[2 * nr + r] = st.y;
 #endif
-#endif
+}
+
+/* Both passes and the row sums in one launch, for a CPU: a work-item takes a band of rows
+ * of one plane and keeps the horizontal pass's last WIN rows in its slice of ring (the
+ * rows in L2, not a map written and read back). The same operations as ssim_hpass then
+ * ssim_vpass and ssim_rowsum: the same bits. */
+__kernel void ssim_forward_rows(const int W, const int H, const int band_rows,
+                                __global const float *a, __global const float *b,
+                                __constant float *w, const float inv_count,
+                                __global float *coef, __global float *rows,
+                                __global float *ring)
+{
+    const int band = get_global_id(0), p = get_global_id(1);
+    const int y0 = band * band_rows;
+    if (y0 >= H) return;
+    const int y1 = (y0 + band_rows < H ? y0 + band_rows : H);
+    const size_t plane = (size_t)W * H, pp = (size_t)p * plane;
+    const size_t np = plane * get_global_size(1), nr = (size_t)get_global_size(1) * H;
+    const size_t rstride = (size_t)WIN * W;      /* a map's WIN rows in the ring */
+    __global float *rg = ring + ((size_t)p * get_global_size(0) + band) * 5 * rstride;
+    int next = (y0 - HALF > 0 ? y0 - HALF : 0);  /* the next row to pass horizontally */
+    for (int y = y0; y < y1; ++y) {
+        const int need = (y + HALF < H ? y + HALF : H - 1);
+        for (; next <= need; ++next) {
+            const size_t off = pp + (size_t)next * W;
+            hpass_row(a + off, b + off, W, 0, w, rg + (size_t)(next % WIN) * W, rstride);
+        }
+        const size_t off = pp + (size_t)y * W;
+        const float rs = vpass_row(rg, rstride, 1, W, H, y, 0, w, inv_count, 0, rows,
+                                   coef + off, np);
+        put_rows(rows, (size_t)p * H + y, nr, rs, a, b, W);
+    }
 }
 
 __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
@@ -326,13 +375,7 @@ __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
     __global const float *row = m + r * W;
     float s = 0.f;
     for (int x = 0; x < W; ++x) s += row[x];
-    rows[r] = s;
-#if STATS
-    const size_t nr = (size_t)get_global_size(1) * H;
-    const float2 st = row_stats(a + r * W, b + r * W, W);
-    rows[nr + r] = st.x;
-    rows[2 * nr + r] = st.y;
-#endif
+    put_rows(rows, r, (size_t)get_global_size(1) * H, s, a, b, W);
 }
 
 __kernel void ssim_hpass_grad(const int W, const int H, __global const float *coef,

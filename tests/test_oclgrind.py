@@ -319,6 +319,12 @@ def test_photometric(oclgrind, layout, grad_b):
     oclgrind.run(ssim_tests.test_photometric_gradient_is_torchs, (1, 2, 11, 17), grad_b)
 
 
+def test_ssim_forward_bands(oclgrind, monkeypatch):
+    """The CPU's one-launch forward in bands of one row and of 20 (each band's horizontal
+    rows in its ring: the ring's reuse and the bands' edges)."""
+    oclgrind.run(ssim_tests.test_forward_bands_give_the_same_bits, 1, 64, monkeypatch)
+
+
 def test_ssim_repeatable(oclgrind):
     a, x = ssim_tests._images(1, 3, 12, 20, seed=3)
     runs = [oclgrind.run(ssim_tests._run, ssim_tests.cl_ssim, a, x, True) for _ in range(2)]

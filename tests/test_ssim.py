@@ -7,6 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import gavatar_cl.ops.ssim as ssim_ops
 from gavatar_cl.backend import stages
 from gavatar_cl.cl.device import get_runtime
 from gavatar_cl.ops.ssim import photometric as cl_photometric
@@ -72,6 +73,25 @@ def test_layouts_give_the_same_bits(shape, monkeypatch):
     for cpu in (True, False):
         monkeypatch.setattr(rt, "is_cpu", cpu)
         runs.append(_run(cl_ssim, a, x, True))
+    for u, v in zip(*runs, strict=True):
+        assert torch.equal(u, v)
+
+
+@pytest.mark.parametrize("min_band, units", [(100, 1), (4, 4), (1, 64)])
+def test_forward_bands_give_the_same_bits(min_band, units, monkeypatch):
+    """The CPU's one-launch forward in bands of 20 rows against one band a plane, bands of
+    5 rows and of one row (each band passes its neighbours' rows again): the same bits."""
+    a, x = _images(1, 3, 40, 37, seed=6)
+    rt = get_runtime()
+    monkeypatch.setattr(rt, "is_cpu", True)
+    runs = []
+    for mb, cu in ((16, 2), (min_band, units)):
+        monkeypatch.setattr(ssim_ops, "MIN_BAND", mb)
+        monkeypatch.setattr(rt, "compute_units", cu)
+        pa = a.clone().requires_grad_()
+        s, l1, se = cl_photometric(pa, x)
+        (s.sum() + 0.5 * l1.sum()).backward()
+        runs.append((s, l1, se, pa.grad))
     for u, v in zip(*runs, strict=True):
         assert torch.equal(u, v)
 

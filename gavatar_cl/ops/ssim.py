@@ -34,19 +34,29 @@ def _shape(rt: Runtime, w: int, h: int, p: int):
     """The pixel kernels' launch (x in runs of VEC pixels, y, plane) and defines.
 
     On a CPU one work-item takes a whole row (RUN vectors) in a group of its own: a CPU
-    device pays a dispatch per work-group and does not vectorise across work-items; the
-    vertical pass then also sums its row (``ROWS``: no map written, no row-sum launch). On
-    a GPU a work-item takes one vector, in groups of up to 256 sized from the device's
+    device pays a dispatch per work-group and does not vectorise across work-items. On a
+    GPU a work-item takes one vector, in groups of up to 256 sized from the device's
     limits."""
     if rt.is_cpu:
-        return (1, h, p), (1, 1, 1), {"VEC": VEC_CPU, "RUN": -(-w // VEC_CPU), "ROWS": 1}
+        return (1, h, p), (1, 1, 1), {"VEC": VEC_CPU, "RUN": -(-w // VEC_CPU)}
     xv = -(-w // VEC_GPU)
     limit = min(256, rt.max_work_group_size)
     sizes = rt.device.max_work_item_sizes
     lx = max(1, min(32, xv, limit, int(sizes[0])))
     ly = max(1, min(limit // lx, h, int(sizes[1])))
-    return ((round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1),
-            {"VEC": VEC_GPU, "RUN": 1, "ROWS": 0})
+    return (round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1), {"VEC": VEC_GPU, "RUN": 1}
+
+
+#: Rows per band of the CPU's one-launch forward at the least: a band passes WIN - 1 rows
+#: more horizontally than it keeps.
+MIN_BAND = 16
+
+
+def _bands(rt: Runtime, h: int, p: int) -> int:
+    """Rows per work-item of ``ssim_forward_rows``: about six bands per compute unit over
+    the ``p`` planes (so the threads finish together), none under ``MIN_BAND`` rows."""
+    per_plane = max(1, min(-(-6 * rt.compute_units // p), h // MIN_BAND))
+    return -(-h // per_plane)
 
 
 #: The window's device buffer per runtime and window size: built once, not every call.
@@ -79,16 +89,21 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
     var = {"WIN": window, "COEF": int(grad), "STATS": int(stats), **layout}
     with Transfer(rt) as tr:
         ba, bb = tr.input(a.detach()), tr.input(b.detach())
-        hbuf = rt.alloc(4 * 5 * p * h * w)
-        # the map only where a separate launch sums its rows
-        mbuf = rt.dummy if layout["ROWS"] else rt.alloc(4 * p * h * w)
         coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
         rbuf = tr.output(rows)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
-                  ba, bb, wts, hbuf)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
-                  hbuf, wts, inv, mbuf, coef, ba, bb, rbuf)
-        if not layout["ROWS"]:
+        if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring
+            band = _bands(rt, h, p)
+            nb = -(-h // band)
+            ring = rt.alloc(4 * nb * p * 5 * window * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_forward_rows", var), (nb, p), None,
+                      i32(w), i32(h), i32(band), ba, bb, wts, inv, coef, rbuf, ring)
+        else:
+            hbuf = rt.alloc(4 * 5 * p * h * w)
+            mbuf = rt.alloc(4 * p * h * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
+                      ba, bb, wts, hbuf)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
+                      hbuf, wts, inv, mbuf, coef)
             tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
                       i32(h), mbuf, ba, bb, rbuf)
     # Each image's C*H row sums in row order, in float32 (add.accumulate adds one term
