@@ -28,8 +28,9 @@
  *   rows[P*H + ...] = sum of |a - b| and rows[2*P*H + ...] = sum of (clamp(a, 0, 1) - b)^2
  *   over the row: 8 lanes (every 8th pixel each, in order), the lanes pairwise, then the
  *   last W % 8 pixels in order (row_stats). in: m[P,H,W], a, b (read only with STATS).
- * ssim_forward_rows  global (NB, P), any local size; the CPU layout only (RUN * VEC >= W: a
- *   work-item passes whole rows): the three above in one launch. Work-item (band, p) takes
+ * ssim_forward_rows  global (NB, P), local (1, 1) (a band a work-group: any local size is
+ *   correct); the CPU layout only (RUN * VEC >= W: a work-item passes whole rows): the
+ *   three above in one launch. Work-item (band, p) takes
  *   rows [band * band_rows, + band_rows) of plane p: the horizontal pass of each row it
  *   needs (its own and HALF either side) into its slice of ring[NB*P][5][WIN][W] (row yy at
  *   yy % WIN, the last WIN rows: in L2, no map written and read back), then for each row
@@ -45,6 +46,10 @@
  *   (the two terms autograd adds for torch's L1 mean beside this SSIM: the same bits).
  *   in : hc[4,P,H,W], a, b, g[B] (dL/d out), gl[B] (dL/d the |a - b| sum, read with L1),
  *        w, C (planes per image); out: da, db.
+ * ssim_backward_rows global (NB, P), local (1, 1), the CPU layout only: the two above in
+ *   one launch, as ssim_forward_rows: work-item (band, p) passes the coef rows its band
+ *   needs horizontally into its slice of ring[NB*P][4][WIN][W], then its rows vertically
+ *   into da (and db). in: coef, a, b, g, gl, w, C, band_rows; out: da, db; the same bits.
  *
  * Variants (-D): WIN (odd window size), COEF (forward keeps the backward's coefficients),
  * GRAD_B, STATS, L1, VEC, RUN, CLANG_BUILTINS (PoCL: the compiler's fma and vector
@@ -378,19 +383,17 @@ __kernel void ssim_rowsum(const int W, const int H, __global const float *m,
     put_rows(rows, r, (size_t)get_global_size(1) * H, s, a, b, W);
 }
 
-__kernel void ssim_hpass_grad(const int W, const int H, __global const float *coef,
-                              __constant float *w, __global float *hc)
+/* The horizontal pass of a row of the 4 coefficient maps (map k at c + k * cstride) from
+ * x = xs (RUN vectors), map k's values to out + x + k * ostride. */
+inline void hgrad_row(__global const float *c, const size_t cstride, const int W,
+                      const int xs, __constant float *w, __global float *out,
+                      const size_t ostride)
 {
-    const int y = get_global_id(1), p = get_global_id(2);
-    const int xs = get_global_id(0) * SPAN;
-    if (y >= H || xs >= W) return;
-    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
-    const size_t np = plane * get_global_size(2);
     float c0[PADN], c1[PADN], c2[PADN], c3[PADN];
-    pad_row(coef + off, xs, W, c0);
-    pad_row(coef + np + off, xs, W, c1);
-    pad_row(coef + 2 * np + off, xs, W, c2);
-    pad_row(coef + 3 * np + off, xs, W, c3);
+    pad_row(c, xs, W, c0);
+    pad_row(c + cstride, xs, W, c1);
+    pad_row(c + 2 * cstride, xs, W, c2);
+    pad_row(c + 3 * cstride, xs, W, c3);
     for (int v = 0; v < RUN; ++v) {
         const int x0 = xs + v * VEC;
         if (x0 >= W) break;
@@ -403,14 +406,79 @@ __kernel void ssim_hpass_grad(const int W, const int H, __global const float *co
             s2 = FMA(wk, VLOAD(0, c2 + j), s2);
             s3 = FMA(wk, VLOAD(0, c3 + j), s3);
         }
-        const size_t i = off + x0;
         const int n = (W - x0 < VEC ? W - x0 : VEC);
-        store_row(s0, hc + i, n);
-        store_row(s1, hc + np + i, n);
-        store_row(s2, hc + 2 * np + i, n);
-        store_row(s3, hc + 3 * np + i, n);
+        store_row(s0, out + x0, n);
+        store_row(s1, out + ostride + x0, n);
+        store_row(s2, out + 2 * ostride + x0, n);
+        store_row(s3, out + 3 * ostride + x0, n);
     }
 }
+
+__kernel void ssim_hpass_grad(const int W, const int H, __global const float *coef,
+                              __constant float *w, __global float *hc)
+{
+    const int y = get_global_id(1), p = get_global_id(2);
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    const size_t np = plane * get_global_size(2);
+    hgrad_row(coef + off, np, W, xs, w, hc + off, np);
+}
+
+/* The vertical pass of the horizontal coefficient rows (map k's row yy at hp + k * mstride
+ * + (ring ? yy % WIN : yy) * W) for row y from x = xs (RUN vectors) and the gradients:
+ * da, db, a, b point at the row, gi and gli are the image's g and gl. */
+inline void vgrad_row(__global const float *hp, const size_t mstride, const int ring,
+                      const int W, const int H, const int y, const int xs,
+                      __constant float *w, __global const float *a, __global const float *b,
+                      const float g_img, const float gl_img, __global float *da,
+                      __global float *db)
+{
+    for (int v = 0; v < RUN; ++v) {
+        const int x0 = xs + v * VEC;
+        if (x0 >= W) break;
+        const int n = (W - x0 < VEC ? W - x0 : VEC);
+        floatV v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
+        for (int k = 0; k < WIN; ++k) {
+            const int yy = y + k - HALF;
+            if (yy < 0 || yy >= H) continue;
+            __global const float *r = hp + (size_t)(ring ? yy % WIN : yy) * W + x0;
+            const floatV wk = (floatV)(w[k]);
+            v0 = FMA(wk, load_row(r, 0, n), v0);
+            v1 = FMA(wk, load_row(r + mstride, 0, n), v1);
+            v2 = FMA(wk, load_row(r + 2 * mstride, 0, n), v2);
+            v3 = FMA(wk, load_row(r + 3 * mstride, 0, n), v3);
+        }
+        const floatV gi = (floatV)(g_img);
+        const floatV va = load_row(a + x0, 0, n), vb = load_row(b + x0, 0, n);
+        floatV ga = gi * (v0 + 2.f * va * v2 + vb * v3);
+    #if GRAD_B
+        floatV gb = gi * (v1 + 2.f * vb * v2 + va * v3);
+    #endif
+    #if L1
+        /* torch's sign: -1, 0 or 1 (0 where a == b; a comparison's true lane is all ones,
+         * so masking 1.0's bits with it gives 1.0 or 0), times the sum's gradient */
+        const floatV d = va - vb, gli = (floatV)(gl_img);
+        const intV one = (intV)(0x3f800000);
+        const floatV sl = gli * (as_floatV((d > 0.f) & one) - as_floatV((d < 0.f) & one));
+        ga = ga + sl;
+    #if GRAD_B
+        gb = gb - sl;
+    #endif
+    #endif
+        store_row(ga, da + x0, n);
+    #if GRAD_B
+        store_row(gb, db + x0, n);
+    #endif
+    }
+}
+
+/* dL/d the |a - b| sum of image p / C (read only with L1) */
+#if L1
+#define GL_IMG(gl, i) ((gl)[i])
+#else
+#define GL_IMG(gl, i) 0.f
+#endif
 
 __kernel void ssim_vpass_grad(const int W, const int H, const int C,
                               __global const float *hc, __global const float *a,
@@ -419,45 +487,40 @@ __kernel void ssim_vpass_grad(const int W, const int H, const int C,
                               __global float *da, __global float *db)
 {
     const int y = get_global_id(1), p = get_global_id(2);
-    if (y >= H) return;
-    for (int v = 0; v < RUN; ++v) {
-        const int x0 = (get_global_id(0) * RUN + v) * VEC;
-        if (x0 >= W) return;
-        const size_t plane = (size_t)W * H, base = (size_t)p * plane + x0;
-        const size_t np = plane * get_global_size(2);
-        const int n = (W - x0 < VEC ? W - x0 : VEC);
-        floatV v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
-        for (int k = 0; k < WIN; ++k) {
-            const int yy = y + k - HALF;
-            if (yy < 0 || yy >= H) continue;
-            const size_t j = base + (size_t)yy * W;
-            const floatV wk = (floatV)(w[k]);
-            v0 = FMA(wk, load_row(hc + j, 0, n), v0);
-            v1 = FMA(wk, load_row(hc + np + j, 0, n), v1);
-            v2 = FMA(wk, load_row(hc + 2 * np + j, 0, n), v2);
-            v3 = FMA(wk, load_row(hc + 3 * np + j, 0, n), v3);
-        }
-        const size_t i = base + (size_t)y * W;
-        const floatV gi = (floatV)(g[p / C]);
-        const floatV va = load_row(a + i, 0, n), vb = load_row(b + i, 0, n);
-        floatV ga = gi * (v0 + 2.f * va * v2 + vb * v3);
-    #if GRAD_B
-        floatV gb = gi * (v1 + 2.f * vb * v2 + va * v3);
-    #endif
-    #if L1
-        /* torch's sign: -1, 0 or 1 (0 where a == b; a comparison's true lane is all ones,
-         * so masking 1.0's bits with it gives 1.0 or 0), times the sum's gradient */
-        const floatV d = va - vb, gli = (floatV)(gl[p / C]);
-        const intV one = (intV)(0x3f800000);
-        const floatV sl = gli * (as_floatV((d > 0.f) & one) - as_floatV((d < 0.f) & one));
-        ga = ga + sl;
-    #if GRAD_B
-        gb = gb - sl;
-    #endif
-    #endif
-        store_row(ga, da + i, n);
-    #if GRAD_B
-        store_row(gb, db + i, n);
-    #endif
+    const int xs = get_global_id(0) * SPAN;
+    if (y >= H || xs >= W) return;
+    const size_t plane = (size_t)W * H, off = (size_t)p * plane + (size_t)y * W;
+    vgrad_row(hc + (size_t)p * plane, plane * get_global_size(2), 0, W, H, y, xs, w, a + off,
+              b + off, g[p / C], GL_IMG(gl, p / C), da + off, db + off);
+}
+
+/* The backward's two passes in one launch, for a CPU (as ssim_forward_rows): work-item
+ * (band, p) passes the coefficient rows its band needs horizontally into its slice of
+ * ring[NB*P][4][WIN][W], then each of its rows vertically into da (and db). */
+__kernel void ssim_backward_rows(const int W, const int H, const int C, const int band_rows,
+                                 __global const float *coef, __global const float *a,
+                                 __global const float *b, __global const float *g,
+                                 __global const float *gl, __constant float *w,
+                                 __global float *da, __global float *db,
+                                 __global float *ring)
+{
+    const int band = get_global_id(0), p = get_global_id(1);
+    const int y0 = band * band_rows;
+    if (y0 >= H) return;
+    const int y1 = (y0 + band_rows < H ? y0 + band_rows : H);
+    const size_t plane = (size_t)W * H, pp = (size_t)p * plane;
+    const size_t np = plane * get_global_size(1);
+    const size_t rstride = (size_t)WIN * W;
+    __global float *rg = ring + ((size_t)p * get_global_size(0) + band) * 4 * rstride;
+    const float g_img = g[p / C], gl_img = GL_IMG(gl, p / C);
+    int next = (y0 - HALF > 0 ? y0 - HALF : 0);
+    for (int y = y0; y < y1; ++y) {
+        const int need = (y + HALF < H ? y + HALF : H - 1);
+        for (; next <= need; ++next)
+            hgrad_row(coef + pp + (size_t)next * W, np, W, 0, w,
+                      rg + (size_t)(next % WIN) * W, rstride);
+        const size_t off = pp + (size_t)y * W;
+        vgrad_row(rg, rstride, 1, W, H, y, 0, w, a + off, b + off, g_img, gl_img, da + off,
+                  db + off);
     }
 }

@@ -91,11 +91,12 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
         ba, bb = tr.input(a.detach()), tr.input(b.detach())
         coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
         rbuf = tr.output(rows)
-        if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring
+        if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring;
+            # a band a work-group (left to itself, PoCL puts them all in one: one thread)
             band = _bands(rt, h, p)
             nb = -(-h // band)
             ring = rt.alloc(4 * nb * p * 5 * window * w)
-            tr.launch(STAGE, rt.kernel(STAGE, "ssim_forward_rows", var), (nb, p), None,
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_forward_rows", var), (nb, p), (1, 1),
                       i32(w), i32(h), i32(band), ba, bb, wts, inv, coef, rbuf, ring)
         else:
             hbuf = rt.alloc(4 * 5 * p * h * w)
@@ -131,15 +132,22 @@ def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
     var = {"WIN": ctx.window, "GRAD_B": int(need_b), "L1": int(gl is not None), **layout}
     g = torch.zeros(bsz) if g is None else g.detach().to(torch.float32).contiguous()
     with Transfer(rt) as tr:
-        hc = rt.alloc(4 * 4 * p * h * w)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
-                  i32(h), ctx.coef, ctx.wts, hc)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
-                  i32(h), i32(c), hc, tr.input(a.detach()), tr.input(b.detach()),
-                  tr.input(g),
-                  rt.dummy if gl is None else
-                  tr.input(gl.detach().to(torch.float32).contiguous()),
-                  ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
+        args = (tr.input(a.detach()), tr.input(b.detach()), tr.input(g),
+                rt.dummy if gl is None else
+                tr.input(gl.detach().to(torch.float32).contiguous()),
+                ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
+        if rt.is_cpu:  # one launch, as the forward
+            band = _bands(rt, h, p)
+            nb = -(-h // band)
+            ring = rt.alloc(4 * nb * p * 4 * ctx.window * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_backward_rows", var), (nb, p), (1, 1),
+                      i32(w), i32(h), i32(c), i32(band), ctx.coef, *args, ring)
+        else:
+            hc = rt.alloc(4 * 4 * p * h * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
+                      i32(h), ctx.coef, ctx.wts, hc)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
+                      i32(h), i32(c), hc, *args)
     return (da if need_a else None), db
 
 
