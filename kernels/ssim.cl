@@ -229,6 +229,12 @@ inline float vpass_row(__global const float *hp, const size_t mstride, const int
                        __constant float *w, const float inv_count, const int store_map,
                        __global float *mrow, __global float *crow, const size_t np)
 {
+    /* the taps' rows, once for all the row's vectors; -1: outside the image */
+    int tap[WIN];
+    for (int k = 0; k < WIN; ++k) {
+        const int yy = y + k - HALF;
+        tap[k] = (yy < 0 || yy >= H) ? -1 : (ring ? yy % WIN : yy);
+    }
     float rs = 0.f;
     for (int v = 0; v < RUN; ++v) {
         const int x0 = xs + v * VEC;
@@ -236,9 +242,8 @@ inline float vpass_row(__global const float *hp, const size_t mstride, const int
         const int n = (W - x0 < VEC ? W - x0 : VEC);
         floatV mu_a = 0.f, mu_b = 0.f, eaa = 0.f, ebb = 0.f, eab = 0.f;
         for (int k = 0; k < WIN; ++k) {
-            const int yy = y + k - HALF;
-            if (yy < 0 || yy >= H) continue;      /* zero padding (the same for all lanes) */
-            __global const float *r = hp + (size_t)(ring ? yy % WIN : yy) * W + x0;
+            if (tap[k] < 0) continue;      /* zero padding (the same for all lanes) */
+            __global const float *r = hp + (size_t)tap[k] * W + x0;
             const floatV wk = (floatV)(w[k]);
             mu_a = FMA(wk, load_row(r, 0, n), mu_a);
             mu_b = FMA(wk, load_row(r + mstride, 0, n), mu_b);
@@ -434,15 +439,19 @@ inline void vgrad_row(__global const float *hp, const size_t mstride, const int 
                       const float g_img, const float gl_img, __global float *da,
                       __global float *db)
 {
+    int tap[WIN];
+    for (int k = 0; k < WIN; ++k) {
+        const int yy = y + k - HALF;
+        tap[k] = (yy < 0 || yy >= H) ? -1 : (ring ? yy % WIN : yy);
+    }
     for (int v = 0; v < RUN; ++v) {
         const int x0 = xs + v * VEC;
         if (x0 >= W) break;
         const int n = (W - x0 < VEC ? W - x0 : VEC);
         floatV v0 = 0.f, v1 = 0.f, v2 = 0.f, v3 = 0.f;
         for (int k = 0; k < WIN; ++k) {
-            const int yy = y + k - HALF;
-            if (yy < 0 || yy >= H) continue;
-            __global const float *r = hp + (size_t)(ring ? yy % WIN : yy) * W + x0;
+            if (tap[k] < 0) continue;
+            __global const float *r = hp + (size_t)tap[k] * W + x0;
             const floatV wk = (floatV)(w[k]);
             v0 = FMA(wk, load_row(r, 0, n), v0);
             v1 = FMA(wk, load_row(r + mstride, 0, n), v1);
