@@ -10,6 +10,9 @@ launches, and the L1 gradient added in the SSIM's backward kernel.
 
 from __future__ import annotations
 
+import weakref
+
+import numpy as np
 import pyopencl as cl
 import torch
 
@@ -44,6 +47,33 @@ def _shape(rt: Runtime, w: int, h: int, p: int):
     return (round_up(xv, lx), round_up(h, ly), p), (lx, ly, 1), {"VEC": VEC_GPU, "RUN": 1}
 
 
+#: Rows per band of the CPU's one-launch forward at the least: a band passes WIN - 1 rows
+#: more horizontally than it keeps.
+MIN_BAND = 16
+
+
+def _bands(rt: Runtime, h: int, p: int) -> int:
+    """Rows per work-item of ``ssim_forward_rows``: about six bands per compute unit over
+    the ``p`` planes (so the threads finish together), none under ``MIN_BAND`` rows."""
+    per_plane = max(1, min(-(-6 * rt.compute_units // p), h // MIN_BAND))
+    return -(-h // per_plane)
+
+
+#: The window's device buffer per runtime and window size: built once, not every call.
+_WINDOWS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _window(rt: Runtime, window: int) -> cl.Buffer:
+    bufs = _WINDOWS.setdefault(rt, {})
+    buf = bufs.get(window)
+    if buf is None:
+        w = gauss_window(window).numpy()
+        buf = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR,
+                        hostbuf=w)
+        bufs[window] = buf
+    return buf
+
+
 def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: bool):
     """The forward launches: (out [B] mean SSIM, or [3, B] with ``stats``: also the sums
     of |a - b| and of (clamp(a, 0, 1) - b)^2 per image; the backward's pooled coefficient
@@ -52,27 +82,39 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
     bsz, c, h, w = a.shape
     p = bsz * c
     inv = f32(1.0 / (c * h * w))
-    out = torch.empty((3, bsz) if stats else (bsz,))
-    wts = rt.alloc(4 * window)
-    cl.enqueue_copy(rt.queue, wts, gauss_window(window).numpy())
+    terms = 3 if stats else 1
+    rows = torch.empty(terms, p * h)
+    wts = _window(rt, window)
     gs, ls, layout = _shape(rt, w, h, p)
     var = {"WIN": window, "COEF": int(grad), "STATS": int(stats), **layout}
     with Transfer(rt) as tr:
         ba, bb = tr.input(a.detach()), tr.input(b.detach())
-        hbuf = rt.alloc(4 * 5 * p * h * w)
-        mbuf = rt.alloc(4 * p * h * w)
         coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
-        rows = rt.alloc(4 * (3 if stats else 1) * p * h)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
-                  ba, bb, wts, hbuf)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
-                  hbuf, wts, inv, mbuf, coef)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
-                  i32(h), mbuf, ba, bb, rows)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_mean", var), (bsz,), None, i32(c * h),
-                  inv, rows, tr.output(out))
+        rbuf = tr.output(rows)
+        if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring;
+            # a band a work-group (left to itself, PoCL puts them all in one: one thread)
+            band = _bands(rt, h, p)
+            nb = -(-h // band)
+            ring = rt.alloc(4 * nb * p * 5 * window * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_forward_rows", var), (nb, p), (1, 1),
+                      i32(w), i32(h), i32(band), ba, bb, wts, inv, coef, rbuf, ring)
+        else:
+            hbuf = rt.alloc(4 * 5 * p * h * w)
+            mbuf = rt.alloc(4 * p * h * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass", var), gs, ls, i32(w), i32(h),
+                      ba, bb, wts, hbuf)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass", var), gs, ls, i32(w), i32(h),
+                      hbuf, wts, inv, mbuf, coef)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_rowsum", var), (h, p), None, i32(w),
+                      i32(h), mbuf, ba, bb, rbuf)
+    # Each image's C*H row sums in row order, in float32 (add.accumulate adds one term
+    # at a time), then the SSIM's times 1 / (C H W): the order ssim.cl's header gives. On
+    # the host: a launch for 3 x B sums of a few hundred terms costs more than the sums.
+    sums = np.add.accumulate(rows.numpy().reshape(terms, bsz, c * h), axis=2)[..., -1]
+    sums[0] *= inv
+    out = torch.from_numpy(np.ascontiguousarray(sums))
     # coef: a pooled device buffer, back to the pool when the autograd context goes
-    return out, (coef if grad else None), wts
+    return (out if stats else out[0]), (coef if grad else None), wts
 
 
 def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
@@ -90,15 +132,22 @@ def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
     var = {"WIN": ctx.window, "GRAD_B": int(need_b), "L1": int(gl is not None), **layout}
     g = torch.zeros(bsz) if g is None else g.detach().to(torch.float32).contiguous()
     with Transfer(rt) as tr:
-        hc = rt.alloc(4 * 4 * p * h * w)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
-                  i32(h), ctx.coef, ctx.wts, hc)
-        tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
-                  i32(h), i32(c), hc, tr.input(a.detach()), tr.input(b.detach()),
-                  tr.input(g),
-                  rt.dummy if gl is None else
-                  tr.input(gl.detach().to(torch.float32).contiguous()),
-                  ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
+        args = (tr.input(a.detach()), tr.input(b.detach()), tr.input(g),
+                rt.dummy if gl is None else
+                tr.input(gl.detach().to(torch.float32).contiguous()),
+                ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
+        if rt.is_cpu:  # one launch, as the forward
+            band = _bands(rt, h, p)
+            nb = -(-h // band)
+            ring = rt.alloc(4 * nb * p * 4 * ctx.window * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_backward_rows", var), (nb, p), (1, 1),
+                      i32(w), i32(h), i32(c), i32(band), ctx.coef, *args, ring)
+        else:
+            hc = rt.alloc(4 * 4 * p * h * w)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_hpass_grad", var), gs, ls, i32(w),
+                      i32(h), ctx.coef, ctx.wts, hc)
+            tr.launch(STAGE, rt.kernel(STAGE, "ssim_vpass_grad", var), gs, ls, i32(w),
+                      i32(h), i32(c), hc, *args)
     return (da if need_a else None), db
 
 
