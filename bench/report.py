@@ -299,8 +299,8 @@ def stage2_sweep_section(d: dict) -> list[str]:
 SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("sort", sort_section, True), ("skin", skin_section, True),
             ("ssim", ssim_section, False),
-            ("train_ab_quiet2", lambda d: ["Training iterations: this stop's code (after) "
-                                           "against the last stop's main (6bf84af):", ""]
+            ("train_ab_proj", lambda d: ["Training iterations: this stop's code (after) "
+                                         "against the last stop's main (b90d8a0):", ""]
              + train_ab_section(d), False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
