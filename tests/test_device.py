@@ -13,6 +13,7 @@ import pytest
 from gavatar_cl.cl import device as device_mod
 from gavatar_cl.cl import icd
 from gavatar_cl.cl import program as program_mod
+from gavatar_cl.cl.bridge import ITEM_GROUP, Transfer
 from gavatar_cl.cl.device import Runtime, check_device, get_runtime
 
 
@@ -161,3 +162,21 @@ def test_register_found_vendors_reports_and_can_be_turned_off(tmp_path, monkeypa
     assert "AMD ROCm" in reg.describe() and str(reg.folder) in reg.describe()
     monkeypatch.setenv("GAVATAR_ICD_SCAN", "0")
     assert "off" in icd.register_found_vendors().describe()
+
+
+@pytest.mark.parametrize("limit", [4096, 48])
+def test_launch_items_groups_within_the_kernels_limit(limit, monkeypatch):
+    """launch_items: fixed groups of ITEM_GROUP, or the kernel's own smaller limit on the
+    device (a GPU kernel heavy in registers), the global size rounded up to a multiple."""
+    class FakeKernel:
+        def get_work_group_info(self, what, device):
+            assert what == cl.kernel_work_group_info.WORK_GROUP_SIZE
+            return limit
+
+    seen = []
+    monkeypatch.setattr(Transfer, "launch", lambda self, stage, k, g, ls, *a: seen.append((g, ls)))
+    k = FakeKernel()
+    Transfer(get_runtime()).launch_items("bin", k, 1000)
+    Transfer(get_runtime()).launch_items("bin", k, 1)
+    ls = min(ITEM_GROUP, limit)
+    assert seen == [((-(-1000 // ls) * ls,), (ls,)), ((ls,), (ls,))]

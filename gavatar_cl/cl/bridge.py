@@ -113,14 +113,19 @@ class Transfer:
 
     def launch_items(self, stage: str, kernel: cl.Kernel, count: int, *args) -> cl.Event:
         """``launch`` over ``count`` work-items (1D) in groups of ITEM_GROUP (within the
-        device's limit), the global size rounded up: the kernel returns for ids >= count.
+        kernel's limit on the device), the global size rounded up: the kernel returns for
+        ids >= count.
 
         The size is fixed because a runtime left to choose takes a local size that divides
         the global one, and PoCL compiles a work-group function for each local size it
         meets: with sizes that change every frame (visible Gaussians, intersections) that
         was a compile of 40-80 ms inside a frame, and groups of one item for a prime count.
         """
-        ls = max(1, min(ITEM_GROUP, self.rt.max_work_group_size))
+        ls = getattr(kernel, "_gavatar_item_group", None)
+        if ls is None:  # the kernel's own limit may sit below the device's (registers)
+            limit = kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE,
+                                               self.rt.device)
+            ls = kernel._gavatar_item_group = max(1, min(ITEM_GROUP, int(limit)))
         return self.launch(stage, kernel, (round_up(count, ls),), (ls,), *args)
 
 
