@@ -46,9 +46,6 @@ inline float16 sel16(float16 a, float16 b, int16 m)   /* m lanes -1: b, 0: a */
     return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
 }
 inline int16 seli16(int16 a, int16 b, int16 m) { return (a & ~m) | (b & m); }
-inline float dot3(float3 a, float3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
-inline float fmin2(float a, float b) { return a < b ? a : b; }
-inline float fmax2(float a, float b) { return a > b ? a : b; }
 inline int finite(float x) { return x == x && x != INFINITY && x != -INFINITY; }
 inline int is_nan(float x) { return x != x; }
 inline float2 ld2(__global const float *p, size_t i) { return (float2)(p[2 * i], p[2 * i + 1]); }
@@ -56,26 +53,16 @@ inline float3 ld3(__global const float *p, size_t i)
 {
     return (float3)(p[3 * i], p[3 * i + 1], p[3 * i + 2]);
 }
-inline float4 ld4(__global const float *p, size_t i)
-{
-    return (float4)(p[4 * i], p[4 * i + 1], p[4 * i + 2], p[4 * i + 3]);
-}
 inline void st2(float2 v, size_t i, __global float *p) { p[2 * i] = v.x; p[2 * i + 1] = v.y; }
 inline void st3(float3 v, size_t i, __global float *p)
 {
     p[3 * i] = v.x; p[3 * i + 1] = v.y; p[3 * i + 2] = v.z;
 }
-inline void st4(float4 v, size_t i, __global float *p)
-{
-    p[4 * i] = v.x; p[4 * i + 1] = v.y; p[4 * i + 2] = v.z; p[4 * i + 3] = v.w;
-}
 /* argument order of vloadn / vstoren */
 #define LD2(i, p) ld2((p), (i))
 #define LD3(i, p) ld3((p), (i))
-#define LD4(i, p) ld4((p), (i))
 #define ST2(v, i, p) st2((v), (i), (p))
 #define ST3(v, i, p) st3((v), (i), (p))
-#define ST4(v, i, p) st4((v), (i), (p))
 inline int any16(int16 m)
 {
     int8 a = m.lo | m.hi;
@@ -84,19 +71,25 @@ inline int any16(int16 m)
     return (c.x | c.y) != 0;
 }
 
-/* graphdeco's ndc2Pix: pixel (x, y) has its centre at integer (x, y). */
-inline float ndc2pix(float v, int size) { return ((v + 1.0f) * (float)size - 1.0f) * 0.5f; }
+/* graphdeco's ndc2Pix: pixel (x, y) has its centre at integer (x, y). A macro: the same
+ * operations for a float or, lane by lane, a vector (project_math.h). */
+#define NDC2PIX(v, size) ((((v) + 1.0f) * (float)(size) - 1.0f) * 0.5f)
 
-/* Tile rectangle [min, max) touched by a splat at pixel p with radius r, clamped to the grid.
- * Clamping happens in float, before the conversion, so huge or far-off splats cannot overflow
- * the int conversion (undefined behaviour in C). Truncation toward zero as graphdeco. */
+/* One axis of the tile rectangle [min, max) touched by a splat at pixel coordinate p with
+ * radius r, clamped to [0, g] by CLAMP (fclamp; project_math.h's vclamp for vectors, so
+ * project_fwd's tile counts and bin's rectangles come from the same operations). Clamping
+ * happens in float, before the conversion, so huge or far-off splats cannot overflow the
+ * int conversion (undefined behaviour in C). Truncation toward zero as graphdeco. */
+#define TILE_MIN(p, r, g, CLAMP) CLAMP(((p) - (r)) / (float)TILE, 0.0f, (g))
+#define TILE_MAX(p, r, g, CLAMP) CLAMP(((p) + (r) + (float)(TILE - 1)) / (float)TILE, 0.0f, (g))
+
 inline void tile_rect(float2 p, float r, int grid_x, int grid_y, int2 *rmin, int2 *rmax)
 {
     float gx = (float)grid_x, gy = (float)grid_y;
-    (*rmin).x = (int)fclamp((p.x - r) / (float)TILE, 0.0f, gx);
-    (*rmin).y = (int)fclamp((p.y - r) / (float)TILE, 0.0f, gy);
-    (*rmax).x = (int)fclamp((p.x + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gx);
-    (*rmax).y = (int)fclamp((p.y + r + (float)(TILE - 1)) / (float)TILE, 0.0f, gy);
+    (*rmin).x = (int)TILE_MIN(p.x, r, gx, fclamp);
+    (*rmin).y = (int)TILE_MIN(p.y, r, gy, fclamp);
+    (*rmax).x = (int)TILE_MAX(p.x, r, gx, fclamp);
+    (*rmax).y = (int)TILE_MAX(p.y, r, gy, fclamp);
 }
 
 /* The exponent of a splat at offset d = mean - pixel: -0.5 (a dx^2 + c dy^2) - b dx dy. */
@@ -340,7 +333,7 @@ INLINE int16 splat_row_bits16(__global const float *rec, int x0, int py0)
     const int16 rows = (y >= rec[R_YLO]) & (y <= rec[R_YHI]) & (int16)(cols);
     float inva = rec[R_INVA];
     if (inva == 0.0f) return rows;
-    float16 dy = rec[R_MY] - ((float)py0 + LANES);
+    float16 dy = rec[R_MY] - y;
     float16 disc = rec[R_A] * rec[R_T] - rec[R_DET] * dy * dy;
     float16 hw = sqrt16(disc) * inva;
     float16 cx = rec[R_MX] + rec[R_B] * dy * inva - (float)x0;

@@ -43,9 +43,7 @@ __kernel void project_fwd(
     vf hy = st.px * P[1] + st.py * P[5] + st.pz * P[9] + P[13];
     vf hw = st.px * P[3] + st.py * P[7] + st.pz * P[11] + P[15];
     vf pw = 1.f / (hw + W_EPS);
-    vf nx = hx * pw, ny = hy * pw;               /* common.h's ndc2pix */
-    vf pixx = ((nx + 1.0f) * (float)W - 1.0f) * 0.5f;
-    vf pixy = ((ny + 1.0f) * (float)H - 1.0f) * 0.5f;
+    vf pixx = NDC2PIX(hx * pw, W), pixy = NDC2PIX(hy * pw, H);
 
     vf mid = 0.5f * (st.a + st.c);
     vf disc = VSQRT(vmax2((vf)(MIN_LAMBDA), mid * mid - det));
@@ -58,19 +56,19 @@ __kernel void project_fwd(
     radius = ok ? vmin2(radius, (vf)(RADIUS_MAX)) : zero;  /* int range; the rect is clamped */
     /* common.h's tile_rect */
     float gx = (float)grid_x, gy = (float)grid_y;
-    vi rminx = VTOINT(vclamp((pixx - radius) / (float)TILE, 0.0f, gx));
-    vi rminy = VTOINT(vclamp((pixy - radius) / (float)TILE, 0.0f, gy));
-    vi rmaxx = VTOINT(vclamp((pixx + radius + (float)(TILE - 1)) / (float)TILE, 0.0f, gx));
-    vi rmaxy = VTOINT(vclamp((pixy + radius + (float)(TILE - 1)) / (float)TILE, 0.0f, gy));
+    vi rminx = VTOINT(TILE_MIN(pixx, radius, gx, vclamp));
+    vi rminy = VTOINT(TILE_MIN(pixy, radius, gy, vclamp));
+    vi rmaxx = VTOINT(TILE_MAX(pixx, radius, gx, vclamp));
+    vi rmaxy = VTOINT(TILE_MAX(pixy, radius, gy, vclamp));
     vi area = (rmaxx - rminx) * (rmaxy - rminy);
     ok = ok && area != 0;
 
 #if SH_DEGREE >= 0
     {
-        vf sh[SH_COEFFS][3], col[3];
+        vf sh[SH_COEFFS][3], col[3], dir[3], dist;
         vi clamped[3];
         load_sh(sh, shs, i0, n);
-        sh_color_lanes(&st, sh, camx, camy, camz, col, clamped);
+        sh_color_lanes(&st, sh, camx, camy, camz, col, clamped, dir, &dist);
         for (int c = 0; c < 3; ++c) scatter(ok ? col[c] : zero, rgb, 3, c, i0, n);
     }
 #endif

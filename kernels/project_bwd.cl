@@ -106,17 +106,13 @@ __kernel void project_bwd(
 
 #if SH_DEGREE >= 0
     {
-        vf sh[SH_COEFFS][3], col[3];
+        vf sh[SH_COEFFS][3], col[3], dir[3], len;
         vi clamped[3];
         load_sh(sh, shs, i0, n);
-        sh_color_lanes(&st, sh, camx, camy, camz, col, clamped);
+        sh_color_lanes(&st, sh, camx, camy, camz, col, clamped, dir, &len);
         vf g[3];
         for (int c = 0; c < 3; ++c) g[c] = clamped[c] ? zero : gather(drgb, 3, c, i0, n);
-        /* the backward's own direction (p - cam) / |p - cam| */
-        vf v0 = px - camx, v1 = py - camy, v2 = pz - camz;
-        vf len = VSQRT(v0 * v0 + v1 * v1 + v2 * v2);
-        vf d0 = v0 / len, d1 = v1 / len, d2 = v2 / len;
-        vf x = d0, y = d1, z = d2;
+        vf x = dir[0], y = dir[1], z = dir[2];
         vf ddx[3], ddy[3], ddz[3];
         vf b[SH_COEFFS];
         b[0] = (vf)(SH_C0);
@@ -172,10 +168,10 @@ __kernel void project_bwd(
         vf gd0 = ddx[0] * g[0] + ddx[1] * g[1] + ddx[2] * g[2];
         vf gd1 = ddy[0] * g[0] + ddy[1] * g[1] + ddy[2] * g[2];
         vf gd2 = ddz[0] * g[0] + ddz[1] * g[1] + ddz[2] * g[2];
-        vf dd = d0 * gd0 + d1 * gd1 + d2 * gd2;
-        dpx += (gd0 - d0 * dd) / len;
-        dpy += (gd1 - d1 * dd) / len;
-        dpz += (gd2 - d2 * dd) / len;
+        vf dd = x * gd0 + y * gd1 + z * gd2;
+        dpx += (gd0 - x * dd) / len;
+        dpy += (gd1 - y * dd) / len;
+        dpz += (gd2 - z * dd) / len;
     }
 #endif
 #if GRAD_MEANS

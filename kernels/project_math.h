@@ -101,7 +101,7 @@ INLINE void scatter_int(vi v, __global int *p, int i0, int n)
 #endif
 }
 
-/* common.h's fmin2 / fmax2 / fclamp / finite, lane by lane */
+/* min, max, common.h's fclamp and finite, lane by lane */
 INLINE vf vmin2(vf a, vf b) { return a < b ? a : b; }
 INLINE vf vmax2(vf a, vf b) { return a > b ? a : b; }
 INLINE vf vclamp(vf v, float lo, float hi) { return v < lo ? (vf)(lo) : (v > hi ? (vf)(hi) : v); }
@@ -212,14 +212,16 @@ INLINE void load_sh(vf sh[SH_COEFFS][3], __global const float *shs, int i0, int 
         for (int c = 0; c < 3; ++c) sh[k][c] = gather(shs, SH_STRIDE * 3, 3 * k + c, i0, n);
 }
 
-/* Colour from SH on the viewing direction (p - cam) / |p - cam|, clamped at 0; clamped[c]
- * set where channel c was < 0. */
+/* Colour from SH on the viewing direction dir = (p - cam) / |p - cam|, clamped at 0;
+ * clamped[c] set where channel c was < 0; dir and *dist = |p - cam| for the backward. */
 INLINE void sh_color_lanes(const proj_lanes *st, vf sh[SH_COEFFS][3], float camx, float camy,
-                           float camz, vf rgb[3], vi clamped[3])
+                           float camz, vf rgb[3], vi clamped[3], vf dir[3], vf *dist)
 {
     vf dx = st->px - camx, dy = st->py - camy, dz = st->pz - camz;
     vf nrm = VSQRT(dx * dx + dy * dy + dz * dz);
     vf x = dx / nrm, y = dy / nrm, z = dz / nrm;
+    dir[0] = x; dir[1] = y; dir[2] = z;
+    *dist = nrm;
 #if SH_DEGREE > 1
     vf xx = x * x, yy = y * y, zz = z * z, xy = x * y, yz = y * z, xz = x * z;
 #endif
