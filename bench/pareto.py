@@ -274,6 +274,18 @@ def fronts(rows: list[dict]) -> dict:
     }
 
 
+def _save_figure(fig, title: str, path: Path) -> Path:
+    """The plots' common finish: a grid and a legend on each panel, the title, the PNG
+    written atomically."""
+    for ax in fig.axes:
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    io.write_figure(path, fig, dpi=110)
+    return path
+
+
 def plot(rows: list[dict], fr: dict, path: Path, title: str,
          base_label: str = "DEMO point") -> Path:
     """Both panels to a PNG, written atomically."""
@@ -320,12 +332,7 @@ def plot(rows: list[dict], fr: dict, path: Path, title: str,
             ax.set_ylim(bottom=y0)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("test PSNR (dB)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    io.write_figure(path, fig, dpi=110)
-    return path
+    return _save_figure(fig, title, path)
 
 
 def budget_fronts(rows: list[dict]) -> dict:
@@ -370,12 +377,7 @@ def plot_budget(rows: list[dict], fr: dict, path: Path, title: str, native: int)
         ax.margins(0.15)
         ax.set_xlabel("animation FPS (stage 1, log)")
         ax.set_ylabel(f"{split} PSNR, subject's box, at {native} px (dB)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    io.write_figure(path, fig, dpi=110)
-    return path
+    return _save_figure(fig, title, path)
 
 
 def by_time(p, args, argv, data: Path, source: dict, env: dict, base: dict,

@@ -52,11 +52,13 @@ def _shape(rt: Runtime, w: int, h: int, p: int):
 MIN_BAND = 16
 
 
-def _bands(rt: Runtime, h: int, p: int) -> int:
-    """Rows per work-item of ``ssim_forward_rows``: about six bands per compute unit over
-    the ``p`` planes (so the threads finish together), none under ``MIN_BAND`` rows."""
+def _bands(rt: Runtime, h: int, p: int) -> tuple[int, int]:
+    """(rows per work-item, bands per plane) of the CPU's band kernels: about six bands per
+    compute unit over the ``p`` planes (so the threads finish together), none under
+    ``MIN_BAND`` rows."""
     per_plane = max(1, min(-(-6 * rt.compute_units // p), h // MIN_BAND))
-    return -(-h // per_plane)
+    band = -(-h // per_plane)
+    return band, -(-h // band)
 
 
 #: The window's device buffer per runtime and window size: built once, not every call.
@@ -93,8 +95,7 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
         rbuf = tr.output(rows)
         if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring;
             # a band a work-group (left to itself, PoCL puts them all in one: one thread)
-            band = _bands(rt, h, p)
-            nb = -(-h // band)
+            band, nb = _bands(rt, h, p)
             ring = rt.alloc(4 * nb * p * 5 * window * w)
             tr.launch(STAGE, rt.kernel(STAGE, "ssim_forward_rows", var), (nb, p), (1, 1),
                       i32(w), i32(h), i32(band), ba, bb, wts, inv, coef, rbuf, ring)
@@ -137,8 +138,7 @@ def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
                 tr.input(gl.detach().to(torch.float32).contiguous()),
                 ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)
         if rt.is_cpu:  # one launch, as the forward
-            band = _bands(rt, h, p)
-            nb = -(-h // band)
+            band, nb = _bands(rt, h, p)
             ring = rt.alloc(4 * nb * p * 4 * ctx.window * w)
             tr.launch(STAGE, rt.kernel(STAGE, "ssim_backward_rows", var), (nb, p), (1, 1),
                       i32(w), i32(h), i32(c), i32(band), ctx.coef, *args, ring)

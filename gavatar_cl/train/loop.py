@@ -219,10 +219,10 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
                     f"{np.mean([h['time']['total'] for h in ep]):.3f} s/iter, lr {lr:.2e}")
             if ckpt_every and it % ckpt_every == 0 and it < stop:
                 save(it)
-            if time_limit is not None and time.perf_counter() - t_start >= time_limit:
-                # one process only: ranks that disagreed on stopping would deadlock
-                if not dist.active:
-                    break
+            # one process only: ranks that disagreed on stopping would deadlock
+            if (time_limit is not None and not dist.active
+                    and time.perf_counter() - t_start >= time_limit):
+                break
     except DistError as exc:
         raise DistError(f"stage {stage}, iteration {it}: {exc}; last good checkpoint: "
                         f"{last_good or 'none written yet'} (continue with --resume)") from None
