@@ -55,7 +55,7 @@ def test_conv_relu_matches_plain_layers_bitwise(c, r, k):
     g = torch.randn(1, c, r, r).contiguous(memory_format=torch.channels_last)
     ref = torch.relu(conv(x))
     out = fused.conv_relu(x, conv)
-    assert "ConvReLU" in type(out.grad_fn).__name__
+    assert "_Conv" in type(out.grad_fn).__name__
     assert torch.equal(out, ref)
     assert out.is_contiguous(memory_format=torch.channels_last)
     for a, b in zip(_grads(conv, x, out, g), _grads(conv, x, ref, g), strict=True):

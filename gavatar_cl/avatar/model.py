@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from gavatar_cl import backend as _backend
-from gavatar_cl.avatar.fused import conv_relu, point_mlp
+from gavatar_cl.avatar.fused import conv2d, conv_relu, point_mlp, resolve_precision
 from gavatar_cl.avatar.pose_encoder import PoseEncoder
 from gavatar_cl.body import kinematics
 from gavatar_cl.body.model import BodyModel
@@ -67,6 +67,11 @@ class AvatarConfig:
     learn_opacity: bool = False  #: an opacity head (paper: opacity 1)
     encoder_width: int = 16  #: stage 2's UNet channels at full resolution
     encoder_depth: int = 3  #: its down-sampling levels
+    #: the decoder's and pose encoder's products: "float32", "bfloat16" (oneDNN's bf16 math
+    #: mode: float32 tensors, bf16-rounded inputs to each product, float32 sums; ~2x faster
+    #: on CPUs with AMX units) or "auto" (bfloat16 on such a CPU, else float32). The
+    #: rasterizer, skinning and losses are float32 whatever this says.
+    network_precision: str = "auto"
 
 
 class Decoded(NamedTuple):
@@ -110,13 +115,13 @@ class PointMLP(nn.Module):
         self.layers = nn.ModuleList(layers)
         self.head = nn.Linear(width, d_out)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """``x`` [..., d_in] -> [..., d_out]."""
+    def forward(self, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        """``x`` [..., d_in] -> [..., d_out] (``bf16``: products in bfloat16 math)."""
         lead = x.shape[:-1]
         # as rows of one matrix: a linear layer's backward on [B, M, C] copies its
         # activations and gradients (bench/train_ab.py); on [B M, C] it does not
         x = x.reshape(-1, x.shape[-1])
-        return point_mlp(x, self.layers, self.head, self.skip).view(*lead, -1)
+        return point_mlp(x, self.layers, self.head, self.skip, bf16).view(*lead, -1)
 
 
 def _bilinear_taps(uv: torch.Tensor, res: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -204,6 +209,8 @@ class AvatarModel(nn.Module):
         self.register_buffer("map_tri", b.faces[m.face].long())
         self.register_buffer("map_bary", m.bary.float())
         self.register_buffer("map_index", (m.texels[:, 0] * r + m.texels[:, 1]).long())
+        #: the network's products in bfloat16 math (``network_precision`` on this machine)
+        self.network_bf16 = resolve_precision(config.network_precision) == "bfloat16"
         c = config.feat_channels
         k = config.conv_kernel
         if k < 1 or k % 2 == 0:
@@ -329,17 +336,18 @@ class AvatarModel(nn.Module):
         # channels-last: the convolutions run faster so (bench/train_ab.py), and the texels'
         # feature vectors are then rows of the map, gathered without a transpose
         cl = torch.channels_last
+        bf16 = self.network_bf16
         pose_feat = None
         feat = self.features.contiguous(memory_format=cl)
         if pose_maps is not None:
-            pose_feat = self.pose_encoder(pose_maps.contiguous(memory_format=cl))
+            pose_feat = self.pose_encoder(pose_maps.contiguous(memory_format=cl), bf16=bf16)
             feat = feat + pose_feat
         for conv in self.convs[:-1:2]:  # (conv, ReLU) pairs, then the last conv
-            feat = conv_relu(feat, conv)
-        feat = self.convs[-1](feat)
+            feat = conv_relu(feat, conv, bf16)
+        feat = conv2d(feat, self.convs[-1], bf16)
         f = self.sample_features(feat)  # [B', M, C]
         uv = self.texel_uv[None].expand(f.shape[0], -1, -1)
-        out = self.mlp(torch.cat([f, uv], -1))
+        out = self.mlp(torch.cat([f, uv], -1), bf16=bf16)
         parts = dict(zip(self.heads, out.split(list(self.heads.values()), -1), strict=True))
         offsets = parts["offset"] * self.config.offset_scale
         lo = self.config.scale_min_texels * self.spacing

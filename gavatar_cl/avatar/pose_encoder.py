@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from gavatar_cl.avatar.fused import conv2d
+
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.LeakyReLU(0.2),
@@ -45,7 +47,15 @@ class PoseEncoder(nn.Module):
         nn.init.normal_(self.out.weight, std=init_std)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        """Pose features of position maps ``x``; ``bf16``: the convolutions' products in
+        bfloat16 math (:func:`gavatar_cl.avatar.fused.conv2d`)."""
+
+        def run(block: nn.Sequential, h: torch.Tensor) -> torch.Tensor:
+            for layer in block:
+                h = conv2d(h, layer, bf16) if isinstance(layer, nn.Conv2d) else layer(h)
+            return h
+
         r = x.shape[-1]
         if x.shape[-2] % 2 ** self.depth or r % 2 ** self.depth:
             raise ValueError(f"position maps of {tuple(x.shape[-2:])} texels: each side must "
@@ -53,9 +63,9 @@ class PoseEncoder(nn.Module):
         skips = []
         h = x
         for i, block in enumerate(self.down):
-            h = block(h if i == 0 else F.avg_pool2d(h, 2))
+            h = run(block, h if i == 0 else F.avg_pool2d(h, 2))
             skips.append(h)
         for block, skip in zip(self.up, reversed(skips[:-1]), strict=True):
-            h = block(torch.cat([F.interpolate(h, scale_factor=2.0, mode="bilinear",
-                                               align_corners=False), skip], 1))
-        return self.out(h)
+            h = run(block, torch.cat([F.interpolate(h, scale_factor=2.0, mode="bilinear",
+                                                    align_corners=False), skip], 1))
+        return conv2d(h, self.out, bf16)
