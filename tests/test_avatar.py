@@ -159,8 +159,12 @@ def test_stage2_starts_at_stage1(trained):
 
     Pose features are then O(1e-4) and move colours and positions by at most that times
     the decoder's gain (measured 5e-5 and 2e-6); the bounds below hold that with margin,
-    while a default-initialised last layer (std ~0.1) fails them by orders of magnitude."""
+    while a default-initialised last layer (std ~0.1) fails them by orders of magnitude.
+    In float32 math: bfloat16 math rounds each product's inputs to 8 bits, so any change
+    that moves an input across a rounding boundary, however small, moves the output by
+    bf16's resolution (test_fused.py bounds that)."""
     model, cfg, subject = load_run(trained[0], stage=1)
+    model.network_bf16 = False
     sp = subject["test"]
     pose = torch.as_tensor(sp.body_pose, dtype=torch.float32).reshape(len(sp), -1, 3)[:1]
     trans = torch.as_tensor(sp.trans, dtype=torch.float32)[:1]
@@ -377,7 +381,8 @@ def test_feature_sampling_is_grid_sample(subject, query_res, feat_res):
 @pytest.mark.parametrize("conv_kernel", [5, 3])
 def test_decode_fused_layers_keep_the_bits(subject, conv_kernel, monkeypatch):
     """decode() on the fused oneDNN layers gives the plain nn layers' attributes and
-    gradients bit for bit, at the paper's 5x5 convolutions and at ``conv_kernel=3``."""
+    gradients bit for bit, at the paper's 5x5 convolutions and at ``conv_kernel=3`` (in
+    float32 math; test_fused.py bounds bfloat16's)."""
     from gavatar_cl.avatar import fused
     from gavatar_cl.data import load_subject
     from gavatar_cl.runs import build_model
@@ -386,7 +391,8 @@ def test_decode_fused_layers_keep_the_bits(subject, conv_kernel, monkeypatch):
         pytest.skip("this torch has no oneDNN: decode() takes the plain path only")
     torch.manual_seed(0)
     model = build_model(load_subject(subject, splits=["train"]),
-                        AvatarConfig(**{**MODEL, "conv_kernel": conv_kernel}))
+                        AvatarConfig(**{**MODEL, "conv_kernel": conv_kernel,
+                                        "network_precision": "float32"}))
     assert model.convs[0].kernel_size == (conv_kernel, conv_kernel)
     with torch.no_grad():  # away from the init, so that some ReLUs are off
         model.features.normal_()

@@ -23,6 +23,7 @@ from gavatar_cl.app.evaluate import main_eval
 from gavatar_cl.app.export import export_run
 from gavatar_cl.app.train import budget_configs, train_stages
 from gavatar_cl.app.train_many import ManyError, summary_table, train_many
+from gavatar_cl.avatar.fused import PRECISIONS
 from gavatar_cl.avatar.model import AvatarConfig
 from gavatar_cl.body.smpl import SMPLFileError
 from gavatar_cl.body.spec import BODIES, GENDERS, BodySpec, BodySpecError
@@ -158,7 +159,8 @@ def _model_config(args) -> AvatarConfig:
                         mlp_depth=args.mlp_depth, mlp_skip=args.mlp_skip,
                         motion_refinement=mr, anisotropic=args.anisotropic,
                         learn_opacity=args.learn_opacity, encoder_width=args.encoder_width,
-                        scale_min_texels=args.scale_min, motion_knots=args.motion_knots)
+                        scale_min_texels=args.scale_min, motion_knots=args.motion_knots,
+                        network_precision=args.network_precision)
 
 
 def _print_summary(r: dict) -> None:
@@ -268,6 +270,11 @@ def _add_model_args(p) -> None:
                    help="motion refinement also fits a correction shared by neighbouring "
                    "frames, piecewise linear with a knot every N training frames (an "
                    "estimator's error drifts slowly; default 0: per-frame only, the paper's)")
+    g.add_argument("--network-precision", choices=PRECISIONS, default=d.network_precision,
+                   help="the decoder's and pose encoder's products: bfloat16 math (float32 "
+                   "tensors, bf16-rounded product inputs, float32 sums; ~2x faster on CPUs "
+                   "with AMX), float32, or auto (bfloat16 where the CPU has AMX-BF16; "
+                   "default)")
 
 
 def _add_schedule_args(p, epochs: int, epochs2: int) -> None:
