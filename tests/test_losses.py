@@ -58,6 +58,24 @@ def test_image_terms_as_before(backend):
     assert torch.allclose(metrics["mse"], mse, rtol=1e-5, atol=0)
 
 
+def test_weighted_is_the_sum_bit_for_bit():
+    """The loss and every term's gradient with the same bits as ``sum(w * v ...)`` (weights
+    of 1 and 0 among them; at this seed the sum's bits depend on its order); no weighted
+    term: 0, as the sum's."""
+    g = torch.Generator().manual_seed(6)
+    vals = torch.rand(5, generator=g) * torch.tensor([1e-3, 0.4, 3.0, 7e-5, 0.9])
+    weights = (0.8, 1.0, 0.0, 10.0 * 0.85 ** 3, 1.0)
+    out = []
+    for fn in (weighted, lambda terms: sum(w * v for w, v in terms.values() if w)):
+        leaves = vals.clone().requires_grad_()
+        terms = {f"t{i}": (w, (leaves[i] * 1.5).exp()) for i, w in enumerate(weights)}
+        loss = fn(terms)
+        loss.backward()
+        out.append((loss.detach(), leaves.grad))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+    assert weighted({"a": (0.0, torch.ones(()))}) == 0
+
+
 def test_one_thread_restores_the_thread_count():
     n = torch.get_num_threads()
     with pytest.raises(RuntimeError):

@@ -90,7 +90,7 @@ def _forward(a: torch.Tensor, b: torch.Tensor, window: int, grad: bool, stats: b
     gs, ls, layout = _shape(rt, w, h, p)
     var = {"WIN": window, "COEF": int(grad), "STATS": int(stats), **layout}
     with Transfer(rt) as tr:
-        ba, bb = tr.input(a.detach()), tr.input(b.detach())
+        ba, bb = tr.input(a), tr.input(b)  # the bridge detaches (a view, no copy)
         coef = rt.alloc(4 * 4 * p * h * w) if grad else rt.dummy
         rbuf = tr.output(rows)
         if rt.is_cpu:  # one launch: bands of rows, the horizontal pass's rows in a ring;
@@ -133,7 +133,7 @@ def _backward(ctx, g: torch.Tensor | None, gl: torch.Tensor | None):
     var = {"WIN": ctx.window, "GRAD_B": int(need_b), "L1": int(gl is not None), **layout}
     g = torch.zeros(bsz) if g is None else g.detach().to(torch.float32).contiguous()
     with Transfer(rt) as tr:
-        args = (tr.input(a.detach()), tr.input(b.detach()), tr.input(g),
+        args = (tr.input(a), tr.input(b), tr.input(g),
                 rt.dummy if gl is None else
                 tr.input(gl.detach().to(torch.float32).contiguous()),
                 ctx.wts, tr.output(da), tr.output(db) if need_b else rt.dummy)

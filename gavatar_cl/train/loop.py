@@ -160,11 +160,11 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
             loss = weighted(terms)
             mse = extras[0].get("mse") if extras else None
             with torch.no_grad():
-                p = float((psnr(pred.detach().clamp(0, 1), gt) if mse is None
-                           else psnr_from_mse(mse)).mean())
+                p = psnr(pred.detach().clamp(0, 1), gt) if mse is None else psnr_from_mse(mse)
+                p = float(p if p.numel() == 1 else p.mean())  # one image's mean: itself
             # the global batch's mean over the ranks (one process: the values themselves)
             metrics = dist.reduce_metrics(
-                {"loss": loss.item(), **{k: float(v.detach()) for k, (_, v) in terms.items()},
+                {"loss": loss.item(), **{k: v.item() for k, (_, v) in terms.items()},
                  "psnr": p}, share)
             t1 = time.perf_counter()
             if not np.isfinite(metrics["loss"]):

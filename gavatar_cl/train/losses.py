@@ -18,8 +18,8 @@ def image_terms(cfg, pred: torch.Tensor, gt: torch.Tensor, lpips_net, lpips_on: 
     "opencl", the torch twin on "torch"); ``metrics``, when given, receives "mse": the
     per-image mean squared error of ``pred.clamp(0, 1)`` from the same pass (for PSNR)."""
     s, l1_sum, se = stages(backend).photometric(pred, gt)
-    if metrics is not None:
-        metrics["mse"] = se / pred[0].numel()
+    if metrics is not None:  # the per-image size from the shape: no view op to ask it
+        metrics["mse"] = se / (pred.numel() // pred.shape[0])
     # the sum / numel: torch's mean's gradient (g / numel), as before the fused pass
     terms = {"l1": (cfg.w_l1, l1_sum.sum() / pred.numel()),
              "dssim": (cfg.w_dssim, 1 - s.mean())}
@@ -60,11 +60,20 @@ def one_thread():
 def frames(images: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``images[idx]`` (any per-frame tensor), a view (no copy) for a single frame."""
     if idx.numel() == 1:
-        i = int(idx.reshape(()))
+        i = int(idx)  # a one-element tensor of any shape
         return images.narrow(0, i, 1)
     return images.index_select(0, idx.reshape(-1))
 
 
 def weighted(terms: dict) -> torch.Tensor:
-    """The loss: the sum of the terms with a non-zero weight."""
-    return sum(w * v for w, v in terms.values() if w)
+    """The loss: the sum of the terms with a non-zero weight, in the terms' order (0 when
+    none has one). A weight of 1 takes the term as it is and the sum starts from the first
+    term, not from 0: the same bits as ``sum(w * v ...)`` (``1 * v`` and ``0 + v`` are
+    exact), two ops fewer on the loss's path and in its backward."""
+    loss = None
+    for w, v in terms.values():
+        if not w:
+            continue
+        t = v if w == 1 else w * v
+        loss = t if loss is None else loss + t
+    return 0 if loss is None else loss

@@ -304,12 +304,14 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
         return pose, trans
 
     def photometric(idx, pose, trans, e_idx, it, epoch, decoded=None, metrics=None):
+        """(the render, the batch's frames, the image terms)."""
         ren = model.render(None, K, e_idx, size, size, pose=pose, trans=trans,
                            expression=model.frame_expression(idx),
                            backend=train_cfg.backend, warmup=it < warm, bg=bg,
                            decoded=decoded)
-        return ren, image_terms(train_cfg, ren.images, frames(images, idx), lpips_net,
-                                epoch >= lpips_from, train_cfg.backend, metrics=metrics)
+        gt = frames(images, idx)
+        return ren, gt, image_terms(train_cfg, ren.images, gt, lpips_net,
+                                    epoch >= lpips_from, train_cfg.backend, metrics=metrics)
 
     def add_prior(terms, idx, pose, trans):
         if prior:
@@ -324,7 +326,7 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             decoded = model.decode(it < warm)
         for _ in range(pose_steps):
             pose, trans = frame_motion(idx, e_idx)
-            _, terms = photometric(idx, pose, trans, e_idx, it, epoch, decoded)
+            _, _, terms = photometric(idx, pose, trans, e_idx, it, epoch, decoded)
             o.optimizer.zero_grad(set_to_none=True)
             weighted(add_prior(terms, idx, pose, trans)).backward()
             o.step()
@@ -360,13 +362,12 @@ def train_stage1(data: str | os.PathLike | None, out: str | os.PathLike,
             pose_only_steps(idx, e_idx, it, epoch)
         pose, trans = frame_motion(idx, e_idx)
         extras: dict = {}
-        ren, terms = photometric(idx, pose, trans, e_idx, it, epoch, metrics=extras)
+        ren, gt, terms = photometric(idx, pose, trans, e_idx, it, epoch, metrics=extras)
         d = ren.decoded
         terms["offset"] = (offset_weight(train_cfg, epoch), (d.offsets ** 2).sum(-1).mean())
         terms["scale"] = (train_cfg.w_scale, d.scales.mean())
         terms["feature"] = (train_cfg.w_feature, mean_square(model.features))
-        return (ren.images, frames(images, idx), add_prior(terms, idx, pose, trans),
-                ren.timings, extras)
+        return ren.images, gt, add_prior(terms, idx, pose, trans), ren.timings, extras
 
     summary = fit(stage=1, model=model, n_frames=n, epochs=e,
                batch_size=train_cfg.batch_size, seed=train_cfg.seed,
