@@ -34,6 +34,7 @@ import gavatar_cl  # noqa: E402,F401  (before torch: it sets torch's OpenMP thre
 # isort: split
 import torch  # noqa: E402
 
+from gavatar_cl.avatar.fused import resolve_precision  # noqa: E402
 from gavatar_cl.backend import stages  # noqa: E402,F401  (re-exported: the benches time each stage)
 from gavatar_cl.cl import get_runtime  # noqa: E402
 from gavatar_cl.data import io  # noqa: E402
@@ -52,13 +53,16 @@ def environment() -> dict:
     return {"opencl_device": device, "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
             "cpu_count": os.cpu_count(),
+            # what network_precision="auto" (the default) means here
+            "network_math_auto": resolve_precision("auto"),
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
 
 
 def print_environment(env: dict) -> None:
     print(f"OpenCL device: {env['opencl_device']}")
     print(f"torch {env['torch']} ({env['torch_threads']} threads), Python {env['python']}, "
-          f"{env['cpu_count']} CPUs, {env['date']}")
+          f"{env['cpu_count']} CPUs, {env['date']}; the network's auto precision: "
+          f"{env.get('network_math_auto', 'float32')}")
 
 
 def results_path(name: str, quick: bool) -> Path:
