@@ -294,14 +294,35 @@ def stage2_sweep_section(d: dict) -> list[str]:
             + d["base_note"]]
     return out + [f"- {note}" for note in d.get("notes", [])]
 
+def precision_section(d: dict) -> list[str]:
+    """precision.json: the demo's schedule in each network precision at each seed."""
+    out = [_made(d) + ":", "", "| precision (math) | seed | test PSNR stage 1 / 2 | novel pose "
+           "1 / 2 | novel view 1 / 2 | iteration ms stage 1 / 2 |", "|---|---|---|---|---|---|"]
+    for r in d["runs"]:
+        cells = []
+        for split in ("test", "novel_pose", "novel_view"):
+            v = [r[f"stage{s}"]["splits"].get(split, {}).get("psnr") for s in (1, 2)]
+            dv = [r["vs_first"][f"stage{s}"].get(split) for s in (1, 2)]
+            cells.append(" / ".join("-" if x is None else f"{x:.2f}" + (
+                f" ({e:+.2f})" if e else "") for x, e in zip(v, dv, strict=True)))
+        out.append(f"| {r['precision']} ({r['math']}) | {r['seed']} | " + " | ".join(cells)
+                   + f" | {r['stage1']['iteration_ms']:.1f} / "
+                   f"{r['stage2']['iteration_ms']:.1f} |")
+    return out + ["", f"In parentheses: the difference to {d['precisions'][0]} at the same "
+                  "seed. Iterations are the training loop's own medians in each run (not "
+                  "side by side: see the train_ab figures for speed)."]
+
+
 #: (result file, its section) in the README's order; the first benchmarks' sections say
 #: when their JSON is missing, the newer ones are left out until it exists
 SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
             ("sort", sort_section, True), ("skin", skin_section, True),
             ("ssim", ssim_section, False),
-            ("train_ab_proj", lambda d: ["Training iterations: this stop's code (after) "
-                                         "against the last stop's main (b90d8a0):", ""]
+            ("train_ab_bf16", lambda d: ["Training iterations: the network in bfloat16 "
+                                         "math (bf16, the default here) against float32 "
+                                         "(f32) and the last stop's main (949d4cb):", ""]
              + train_ab_section(d), False),
+            ("precision", precision_section, False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
             ("pareto", pareto_section, False), ("pareto_hard", pareto_hard_section, False),

@@ -401,3 +401,34 @@ def test_stage2_sweep_and_regions(tmp_path):
             == pytest.approx(1, abs=1e-6)
         assert r[st]["skirt"]["pixels_share"] > 0  # the hard subject's skirt is seen
     assert (tmp_path / "r.png").stat().st_size > 0
+
+
+def test_precision_quick(tmp_path):
+    """bench/precision.py: each precision's run trained and scored after both stages, the
+    baseline's differences zero, "auto" resolved; a second call reads the runs back, and a
+    folder holding other options is refused."""
+    work = tmp_path / "runs"
+    args = ("--workdir", str(work), "--precisions", "float32,bfloat16")
+    d = _run("precision.py", tmp_path / "p.json", *args)
+    f32, b16 = d["runs"]
+    assert (f32["math"], f32["precision"]) == ("float32", "float32")
+    assert b16["math"] == "bfloat16" and d["seeds"] == [0]
+    for r in (f32, b16):
+        assert not r["read_back"]
+        for s in ("stage1", "stage2"):
+            assert r[s]["iteration_ms"] > 0 and r[s]["train_s"] > 0
+            assert {"test", "novel_pose"} <= set(r[s]["splits"])
+            assert all(10 < v["psnr"] < 60 for v in r[s]["splits"].values())
+    assert all(v == 0 for s in f32["vs_first"].values() for v in s.values())
+    assert b16["vs_first"]["stage2"]["test"] == pytest.approx(
+        b16["stage2"]["splits"]["test"]["psnr"] - f32["stage2"]["splits"]["test"]["psnr"])
+    again = _run("precision.py", tmp_path / "p2.json", *args)
+    assert all(r["read_back"] for r in again["runs"])
+    assert [r["stage2"] for r in again["runs"]] == [f32["stage2"], b16["stage2"]]
+    (work / "float32_s1").mkdir()
+    (work / "float32_s1" / "config.json").write_text((work / "float32_s0" / "config.json")
+                                                      .read_text())
+    res = subprocess.run([sys.executable, str(ROOT / "bench" / "precision.py"), "--quick",
+                          "--json", str(tmp_path / "p3.json"), "--seeds", "1", *args],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode != 0 and "other options" in res.stderr

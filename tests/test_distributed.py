@@ -34,10 +34,14 @@ from tests.dist_helpers import (
 
 # tests/test_avatar.py's small model (2558 Gaussians); motion refinement on, so that the
 # sparse pose embeddings (SparseAdam) are trained and reduced too.
+#: float32 math in the network: the error bounds below are float32's, and in bfloat16 math
+#: one process rounds a batch's summed gradient where each rank rounds its image's
+#: (test_fused.py bounds bfloat16's products)
 MODEL = dict(query_res=64, feat_channels=16, feat_res=32, mlp_width=32, mlp_depth=3,
-             mlp_skip=2, motion_refinement=True)
+             mlp_skip=2, motion_refinement=True, network_precision="float32")
 MODEL_ARGS = ["--query-res", "64", "--feat-channels", "16", "--feat-res", "32",
-              "--mlp-width", "32", "--mlp-depth", "3", "--mlp-skip", "2"]
+              "--mlp-width", "32", "--mlp-depth", "3", "--mlp-skip", "2",
+              "--network-precision", "float32"]
 N_GAUSSIANS = 2558
 U = 2.0 ** -24  # float32 unit roundoff
 TIMEOUT = 240  # s, any launch of ranks (generous: this machine is shared and loaded)

@@ -272,7 +272,7 @@ def _add_model_args(p) -> None:
                    "estimator's error drifts slowly; default 0: per-frame only, the paper's)")
     g.add_argument("--network-precision", choices=PRECISIONS, default=d.network_precision,
                    help="the decoder's and pose encoder's products: bfloat16 math (float32 "
-                   "tensors, bf16-rounded product inputs, float32 sums; ~2x faster on CPUs "
+                   "tensors, bf16-rounded product inputs, float32 sums; faster on CPUs "
                    "with AMX), float32, or auto (bfloat16 where the CPU has AMX-BF16; "
                    "default)")
 

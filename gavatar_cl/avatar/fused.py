@@ -16,7 +16,8 @@ checks, other devices) takes the plain ``nn`` path.
 (``torch.backends.mkldnn.{matmul,conv}.fp32_precision = "bf16"``, only while the layer runs):
 the tensors stay float32, each product's inputs are rounded to bfloat16 (8 significant bits)
 and accumulated in float32, as TF32 does on NVIDIA GPUs. On a CPU with AMX-BF16 units the
-products run ~2x faster (bench/train_ab.py); elsewhere oneDNN may compute them in float32.
+products run faster (a stage-1 training iteration of the demo 0.88x:
+bench/results/train_ab_bf16.json); elsewhere oneDNN may compute them in float32.
 :func:`resolve_precision` says which mode a model's ``network_precision`` names here.
 """
 

@@ -68,7 +68,7 @@ class AvatarConfig:
     encoder_width: int = 16  #: stage 2's UNet channels at full resolution
     encoder_depth: int = 3  #: its down-sampling levels
     #: the decoder's and pose encoder's products: "float32", "bfloat16" (oneDNN's bf16 math
-    #: mode: float32 tensors, bf16-rounded inputs to each product, float32 sums; ~2x faster
+    #: mode: float32 tensors, bf16-rounded inputs to each product, float32 sums; faster
     #: on CPUs with AMX units) or "auto" (bfloat16 on such a CPU, else float32). The
     #: rasterizer, skinning and losses are float32 whatever this says.
     network_precision: str = "auto"
