@@ -21,6 +21,7 @@ from gavatar_cl.runs import (
     read_checkpoint,
     write_checkpoint,
 )
+from gavatar_cl.train.allocator import keep_freed_memory
 from gavatar_cl.train.distributed import Dist, DistError, current
 from gavatar_cl.train.losses import weighted
 
@@ -97,7 +98,12 @@ def fit(*, stage: int, model: torch.nn.Module, n_frames: int, epochs: int,
     ``dist``: the ranks of a distributed job (default :func:`~.distributed.current`);
     ``batch_size`` is then per rank, each global batch of ``world * batch_size`` frames is
     split over the ranks and their gradients summed: the same iterations as one process
-    with the global batch. Rank 0 writes the checkpoint, history, log and progress bar."""
+    with the global batch. Rank 0 writes the checkpoint, history, log and progress bar.
+
+    The process's C allocator then keeps freed memory for reuse
+    (:func:`~.allocator.keep_freed_memory`): every iteration frees and allocates the same
+    blocks again."""
+    keep_freed_memory()
     dist = dist or current()
     global_batch = batch_size * dist.world
     iters_per_epoch = -(-n_frames // global_batch)
