@@ -323,6 +323,10 @@ SECTIONS = [("demo", demo_section, False), ("fps", fps_section, True),
                                          "(f32) and the last stop's main (949d4cb):", ""]
              + train_ab_section(d), False),
             ("precision", precision_section, False),
+            ("train_ab_malloc", lambda d: ["Training iterations: freed memory kept for the "
+                                           "next iteration (after) against main before it "
+                                           "(a514e2e):", ""]
+             + train_ab_section(d), False),
             ("peak", peak_section, False), ("stress", stress_section, False),
             ("fps", avatar_animation_section, False), ("train_time", train_time_section, False),
             ("pareto", pareto_section, False), ("pareto_hard", pareto_hard_section, False),
