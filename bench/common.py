@@ -62,7 +62,7 @@ def print_environment(env: dict) -> None:
     print(f"OpenCL device: {env['opencl_device']}")
     print(f"torch {env['torch']} ({env['torch_threads']} threads), Python {env['python']}, "
           f"{env['cpu_count']} CPUs, {env['date']}; the network's auto precision: "
-          f"{env.get('network_math_auto', 'float32')}")
+          f"{env['network_math_auto']}")
 
 
 def results_path(name: str, quick: bool) -> Path:

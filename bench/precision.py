@@ -49,6 +49,7 @@ def run_one(run: Path, data: Path, sched: dict, precision: str, seed: int) -> di
     tc, mc, c2 = _configs(sched, "opencl", None)
     tc, c2 = dataclasses.replace(tc, seed=seed), dataclasses.replace(c2, seed=seed)
     mc = dataclasses.replace(mc, network_precision=precision)
+    resolved = resolve_precision(precision)
     if (run / "config.json").is_file():  # the schedule's options; "auto" as it means here
         cfg = read_config(run)
         stored = {**dataclasses.asdict(AvatarConfig()), **cfg["model"]}
@@ -56,7 +57,7 @@ def run_one(run: Path, data: Path, sched: dict, precision: str, seed: int) -> di
                 "epochs": cfg["train"]["epochs"],
                 "network_precision": resolve_precision(stored["network_precision"])}
         want = {**{k: sched[k] for k in MODEL_KEYS}, "seed": seed, "epochs": sched["epochs"],
-                "network_precision": resolve_precision(precision)}
+                "network_precision": resolved}
         if have != want:
             raise SystemExit(f"{run}: holds a run of other options ({have}); move it away")
     done = stage_finished(run, 1) and stage_finished(run, 2)
@@ -64,7 +65,7 @@ def run_one(run: Path, data: Path, sched: dict, precision: str, seed: int) -> di
     for s in (1, 2):
         if not done or not (run / "eval" / f"stage{s}" / "metrics.json").is_file():
             main_eval(str(run), None, backend="opencl", stage=s, quiet=True)
-    return {"precision": precision, "math": resolve_precision(precision), "seed": seed,
+    return {"precision": precision, "math": resolved, "seed": seed,
             "run": str(run), "read_back": done,
             **{f"stage{s}": _stage_record(run, s) for s in (1, 2)}}
 
