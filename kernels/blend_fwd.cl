@@ -31,7 +31,7 @@
  * candidates. Around it pack_splats and gather_recs (a 64-byte record per Gaussian and
  * per intersection): about a fifth of the group's time.
  */
-#include "common.h"
+#include "lanes.h"
 #include "blend_math.h"
 
 #ifndef FIXED_OPACITY
@@ -42,25 +42,68 @@
 #endif
 #define NPIX (ROWS * TILE)
 
+/* The reach of GLANES splats (lanes.h): inside q <= t, opacity * exp(-q/2) may reach
+ * ALPHA_MIN. These are pure filters -- the exact per-pixel tests decide -- so t is widened by
+ * 1% + 0.01 and rows and columns by one each side, to stay a superset despite rounding (and
+ * despite the last bits of log, which differ between a device's scalar and vector forms). A
+ * splat below ALPHA_MIN reaches nothing (t = -1, empty bounds); a conic that is not positive
+ * definite, or bounds that are not numbers, get every pixel of the splat's tiles (infinite
+ * bounds, inva = 0). Every case is a select of lanes: no branch per Gaussian. */
+INLINE void splat_reach(vf a, vf c, vf det, vf o, vf mx, vf my, vf *t, vf *ylo, vf *yhi,
+                        vf *xlo, vf *xhi, vf *inva)
+{
+    const vf inf = (vf)(INFINITY), one = (vf)(1.0f), zero = (vf)(0.0f);
+    vi lit = o >= ALPHA_MIN;                     /* false for NaN */
+    vf tt = 2.0f * log(255.0f * o) * 1.01f + 0.01f;
+    /* the ellipse q <= t spans |dy| <= sqrt(a t / det) and |dx| <= sqrt(c t / det) */
+    vf hy = VSQRT(a * tt / det), hx = VSQRT(c * tt / det);
+    vf y0 = VFLOOR(my - hy) - 1.0f, y1 = VCEIL(my + hy) + 1.0f;
+    vf x0 = VFLOOR(mx - hx) - 1.0f, x1 = VCEIL(mx + hx) + 1.0f;
+    vf ia = 1.0f / a;
+    vi bounded = lit && a > 0.0f && det > 0.0f && y0 == y0 && y1 == y1 && x0 == x0
+                 && x1 == x1 && vfinite(ia);
+    *t = lit ? tt : -one;
+    *ylo = bounded ? y0 : (lit ? -inf : one);
+    *yhi = bounded ? y1 : (lit ? inf : zero);
+    *xlo = bounded ? x0 : (lit ? -inf : one);
+    *xhi = bounded ? x1 : (lit ? inf : zero);
+    *inva = bounded ? ia : zero;
+}
+
 __kernel void pack_splats(const int n, __global const float *means2d,
                           __global const float *conics, __global const float *opacities,
                           const float opac, __global const float *colors, __global float *recs)
 {
-    int g = get_global_id(0);
-    if (g >= n) return;
+    const int i0 = get_global_id(0) * GLANES;
+    if (i0 >= n) return;
 #if FIXED_OPACITY
-    float o = opac;
+    vf o = (vf)(opac);
 #else
-    float o = opacities[g];
+    vf o = gather(opacities, 1, 0, i0, n);
 #endif
-    float rec[REC];
-    float2 m = LD2(g, means2d);
-    float3 con = LD3(g, conics), col = LD3(g, colors);
-    rec[R_MX] = m.x; rec[R_MY] = m.y;
-    rec[R_A] = con.x; rec[R_B] = con.y; rec[R_C] = con.z; rec[R_O] = o;
-    rec[R_COL_R] = col.x; rec[R_COL_G] = col.y; rec[R_COL_B] = col.z;
-    splat_reach(con, o, m.x, m.y, rec);
-    for (int q = 0; q < REC; ++q) recs[(size_t)g * REC + q] = rec[q];
+    vf mx = gather(means2d, 2, 0, i0, n), my = gather(means2d, 2, 1, i0, n);
+    vf a = gather(conics, 3, 0, i0, n), b = gather(conics, 3, 1, i0, n);
+    vf c = gather(conics, 3, 2, i0, n);
+    vf f[REC];
+    f[R_MX] = mx; f[R_MY] = my; f[R_A] = a; f[R_B] = b; f[R_C] = c; f[R_O] = o;
+    for (int k = 0; k < 3; ++k) f[R_COL_R + k] = gather(colors, 3, k, i0, n);
+    f[R_DET] = a * c - b * b;
+    splat_reach(a, c, f[R_DET], o, mx, my, &f[R_T], &f[R_YLO], &f[R_YHI], &f[R_XLO],
+                &f[R_XHI], &f[R_INVA]);
+#if GLANES == 16
+    /* lane k's record is row k of the transpose of f: one 64-byte store each */
+    float rec[GLANES * REC];
+    for (int q = 0; q < REC; ++q) {
+        float t[GLANES];
+        ST16F(f[q], t);
+        for (int k = 0; k < GLANES; ++k) rec[k * REC + q] = t[k];
+    }
+    const int m = imin(GLANES, n - i0);
+    for (int k = 0; k < m; ++k)
+        ((__global float16 *)recs)[i0 + k] = LD16F(rec + k * REC);
+#else
+    for (int q = 0; q < REC; ++q) recs[(size_t)i0 * REC + q] = f[q];
+#endif
 }
 
 /* One record per sorted intersection, so a tile's walk reads memory in order. */

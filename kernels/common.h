@@ -114,32 +114,6 @@ inline void tile_block(int tile, int row0, int rows, int grid_x, int W, int H, i
  * pack_splats; slots R_* from constants.py's SPLAT_RECORD), so a tile's walk touches one
  * cache line per splat. */
 
-/* The reach of a splat: inside q <= t, opacity * exp(-q/2) may reach ALPHA_MIN. These are
- * pure filters -- the exact per-pixel tests decide -- so t is widened by 1% + 0.01 and rows
- * and columns by one each side, to stay a superset despite rounding. A conic that is not
- * positive definite gets every pixel of its tiles. */
-inline void splat_reach(float3 con, float opacity, float mx, float my, float *rec)
-{
-    rec[R_T] = -1.0f; rec[R_YLO] = 1.0f; rec[R_YHI] = 0.0f; rec[R_INVA] = 0.0f;
-    rec[R_XLO] = 1.0f; rec[R_XHI] = 0.0f;
-    rec[R_DET] = con.x * con.z - con.y * con.y;
-    if (!(opacity >= ALPHA_MIN)) return;
-    float t = 2.0f * log(255.0f * opacity) * 1.01f + 0.01f;
-    float det = rec[R_DET];
-    rec[R_T] = t;
-    rec[R_YLO] = -INFINITY; rec[R_YHI] = INFINITY;
-    rec[R_XLO] = -INFINITY; rec[R_XHI] = INFINITY;
-    if (!(con.x > 0.0f) || !(det > 0.0f)) return;
-    /* the ellipse q <= t spans |dy| <= F_SQRT(a t / det) and |dx| <= F_SQRT(c t / det) */
-    float hy = F_SQRT(con.x * t / det), hx = F_SQRT(con.z * t / det);
-    float ylo = F_FLOOR(my - hy) - 1.0f, yhi = F_CEIL(my + hy) + 1.0f;
-    float xlo = F_FLOOR(mx - hx) - 1.0f, xhi = F_CEIL(mx + hx) + 1.0f;
-    if (is_nan(ylo) || is_nan(yhi) || is_nan(xlo) || is_nan(xhi) || !finite(1.0f / con.x))
-        return;
-    rec[R_YLO] = ylo; rec[R_YHI] = yhi; rec[R_XLO] = xlo; rec[R_XHI] = xhi;
-    rec[R_INVA] = 1.0f / con.x;
-}
-
 /* Bits of the columns [lo, hi] (0 <= lo, hi < 32); 0 when lo > hi. */
 inline uint col_bits(int lo, int hi)
 {

@@ -1,13 +1,8 @@
 /* project_math.h -- stage 1's per-Gaussian arithmetic, shared by project_fwd (project.cl) and
  * project_bwd (project_bwd.cl), on GLANES Gaussians at once.
  *
- * A work-item takes Gaussians i0 ... i0 + GLANES - 1 as the lanes of one vector (GLANES 16 on
- * a CPU device, 1 -- plain floats -- elsewhere). PoCL does not run the one-Gaussian form of
- * these kernels on its SIMD lanes: clang's SLP pass pairs the x and y arithmetic into short
- * vectors before PoCL builds the work-group loop, and a loop holding vector values is not
- * vectorised. Each lane does what a one-Gaussian work-item does, as the same expressions
- * (contraction is off, common.h: every operation rounds as written), so every GLANES gives the
- * same bits. Lanes past n compute on a copy of Gaussian n - 1 and store nothing.
+ * A work-item takes Gaussians i0 ... i0 + GLANES - 1 as the lanes of one vector (lanes.h: 16
+ * on a CPU device, 1 -- plain floats -- elsewhere; every GLANES gives the same bits).
  *
  * Variants (-D): COV_MODE (0 anisotropic, 1 isotropic, 2 precomputed, 3 axis-aligned: three
  * scales and no rotation -- COV_MODE 0 with identity quaternions, bit for bit, forward and
@@ -16,7 +11,7 @@
 #ifndef PROJECT_MATH_H
 #define PROJECT_MATH_H
 
-#include "common.h"
+#include "lanes.h"
 
 #ifndef COV_MODE
 #define COV_MODE 0
@@ -27,85 +22,7 @@
 #ifndef SH_STRIDE
 #define SH_STRIDE 1
 #endif
-#ifndef GLANES
-#define GLANES 1
-#endif
 #define SH_COEFFS ((SH_DEGREE + 1) * (SH_DEGREE + 1))
-
-#if GLANES == 16
-typedef float16 vf;
-typedef int16 vi;
-#define VSQRT(x) sqrt16(x)
-#define VCEIL(x) CEIL16(x)
-#define VTOINT(x) TO_INT16(x)
-#elif GLANES == 1
-typedef float vf;
-typedef int vi;
-#define VSQRT(x) F_SQRT(x)
-#define VCEIL(x) F_CEIL(x)
-#define VTOINT(x) ((int)(x))
-#else
-#error "GLANES must be 1 or 16"
-#endif
-
-/* lane k = p[(i0 + k) * stride + off], the Gaussian index clamped to n - 1 (offsets from
- * the work-item's first Gaussian are small ints: one 16-lane gather on AVX-512) */
-INLINE vf gather(__global const float *p, int stride, int off, int i0, int n)
-{
-#if GLANES == 1
-    return p[(size_t)i0 * stride + off];
-#else
-    __global const float *base = p + (size_t)i0 * stride + off;
-    const int last = n - 1 - i0;
-    float t[GLANES];
-    for (int k = 0; k < GLANES; ++k) t[k] = base[imin(k, last) * stride];
-    return LD16F(t);
-#endif
-}
-
-INLINE vi gather_int(__global const int *p, int i0, int n)
-{
-#if GLANES == 1
-    return p[i0];
-#else
-    const int last = n - 1 - i0;
-    int t[GLANES];
-    for (int k = 0; k < GLANES; ++k) t[k] = p[i0 + imin(k, last)];
-    return LD16I(t);
-#endif
-}
-
-/* p[(i0 + k) * stride + off] = lane k, for the lanes below n */
-INLINE void scatter(vf v, __global float *p, int stride, int off, int i0, int n)
-{
-#if GLANES == 1
-    p[(size_t)i0 * stride + off] = v;
-#else
-    __global float *base = p + (size_t)i0 * stride + off;
-    float t[GLANES];
-    ST16F(v, t);
-    const int m = imin(GLANES, n - i0);
-    for (int k = 0; k < m; ++k) base[k * stride] = t[k];
-#endif
-}
-
-INLINE void scatter_int(vi v, __global int *p, int i0, int n)
-{
-#if GLANES == 1
-    p[i0] = v;
-#else
-    int t[GLANES];
-    ST16I(v, t);
-    const int m = imin(GLANES, n - i0);
-    for (int k = 0; k < m; ++k) p[i0 + k] = t[k];
-#endif
-}
-
-/* min, max, common.h's fclamp and finite, lane by lane */
-INLINE vf vmin2(vf a, vf b) { return a < b ? a : b; }
-INLINE vf vmax2(vf a, vf b) { return a > b ? a : b; }
-INLINE vf vclamp(vf v, float lo, float hi) { return v < lo ? (vf)(lo) : (v > hi ? (vf)(hi) : v); }
-INLINE vi vfinite(vf x) { return x == x && x != INFINITY && x != -INFINITY; }
 
 /* entry (i, j) of the packed symmetric xx xy xz yy yz zz layout */
 #define SYM(S, i, j) (S)[(i) <= (j) ? (i) * (5 - (i)) / 2 + (j) : (j) * (5 - (j)) / 2 + (i)]

@@ -153,3 +153,15 @@ def host_zeros(*shape, dtype=torch.float32) -> torch.Tensor:
     t = torch.empty(shape, dtype=dtype)  # torch's allocations are 64-byte aligned
     t.numpy().fill(0)
     return t
+
+
+def lanes_launch(rt, n: int) -> tuple[int, tuple[int], tuple[int] | None]:
+    """(GLANES, global size, local size) of a per-Gaussian kernel written over kernels/
+    lanes.h's vectors (project_fwd, project_bwd, pack_splats), for n Gaussians.
+
+    A CPU device takes 16 Gaussians per work-item on its SIMD lanes, in groups of 16: PoCL
+    keeps each item's private arrays (project's SH-3: ~5 KB) for the whole group on its
+    thread's stack. A GPU takes one per work-item."""
+    if rt.is_cpu:
+        return 16, (round_up(-(-n // 16), 16),), (16,)
+    return 1, (n,), None

@@ -9,7 +9,7 @@ import torch
 
 from gavatar_cl.binning import Binning
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32
+from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32, lanes_launch
 from gavatar_cl.cl.staging import staged
 from gavatar_cl.constants import GRAD_SLOTS, SPLAT_RECORD, TILE
 from gavatar_cl.settings import RasterSettings
@@ -48,8 +48,10 @@ def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
     out = rt.alloc(4 * REC * m)
     if n and m:
         recs = rt.alloc(4 * REC * n)
-        k = rt.kernel("blend_fwd", "pack_splats", {"FIXED_OPACITY": int(fixed is not None)})
-        tr.launch_items("blend", k, n, i32(n), tr.input(means2d.detach()),
+        lanes, gsize, lsize = lanes_launch(rt, n)
+        k = rt.kernel("blend_fwd", "pack_splats",
+                      {"FIXED_OPACITY": int(fixed is not None), "GLANES": lanes})
+        tr.launch("blend", k, gsize, lsize, i32(n), tr.input(means2d.detach()),
                   tr.input(conics.detach()),
                   rt.dummy if fixed is not None else tr.input(opacities.detach()),
                   f32(fixed or 0.0), tr.input(colors.detach()), recs)

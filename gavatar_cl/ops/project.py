@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from gavatar_cl.cl import get_runtime
-from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32, round_up
+from gavatar_cl.cl.bridge import Transfer, f32, host_zeros, i32, lanes_launch
 from gavatar_cl.cl.staging import staged
 from gavatar_cl.settings import RasterSettings
 
@@ -41,17 +41,6 @@ def _opt(tr: Transfer, t):
     return tr.input(t.detach()) if t is not None else tr.rt.dummy
 
 
-def _lanes_launch(rt, n: int):
-    """(GLANES, global size, local size) of project_fwd / project_bwd for n Gaussians.
-
-    A CPU device takes 16 Gaussians per work-item on its SIMD lanes (kernels/
-    project_math.h), in groups of 16: PoCL keeps each item's private arrays (SH-3: ~5 KB)
-    for the whole group on its thread's stack. A GPU takes one per work-item."""
-    if rt.is_cpu:
-        return 16, (round_up(-(-n // 16), 16),), (16,)
-    return 1, (n,), None
-
-
 class _Project(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means3d, scales, rotations, cov3d, shs, settings: RasterSettings):
@@ -68,7 +57,7 @@ class _Project(torch.autograd.Function):
         if n:
             gx, gy = settings.grid
             with Transfer(rt) as tr:
-                lanes, gsize, lsize = _lanes_launch(rt, n)
+                lanes, gsize, lsize = lanes_launch(rt, n)
                 k = rt.kernel("project", "project_fwd", dict(var, GLANES=lanes))
                 tr.launch("project", k, gsize, lsize, i32(n), tr.input(means3d.detach()),
                           _opt(tr, scales), _opt(tr, rotations), _opt(tr, cov3d),
@@ -112,7 +101,7 @@ class _Project(torch.autograd.Function):
             def out(t):
                 return tr.output(t) if t is not None else rt.dummy
 
-            lanes, gsize, lsize = _lanes_launch(rt, n)
+            lanes, gsize, lsize = lanes_launch(rt, n)
             k = rt.kernel("project_bwd", "project_bwd", dict(var, GLANES=lanes))
             tr.launch("backward", k, gsize, lsize, i32(n), tr.input(means3d.detach()),
                       _opt(tr, scales), _opt(tr, rotations), _opt(tr, cov3d), _opt(tr, shs),
