@@ -163,14 +163,14 @@ MODELS = {
              "ops = 6 n passes; bytes = 20 n passes (hist reads 4n, scatter reads 8n writes "
              "8n) summed over the depth sort (n = V, 31 bits) and the tile sort (n = M, "
              "tile_bits bits); passes from ops/sort._plan"),
-    "blend fwd": ("pack_splats, gather_recs, blend_fwd",
+    "blend fwd": ("pack_splats, blend_fwd",
                   "flops = 30 Q + 20 N; bytes = N (inputs 36 [+4 opacity] + 64 record) + "
-                  "M (4 + 64 + 64 gather + 64 blend read) + 20 P + 8 T"),
+                  "M (4 gid + 64 record read through it) + 20 P + 8 T"),
     "project bwd": ("project_bwd", "flops = 2.5 x the forward's per Gaussian; bytes = N * "
                     "(2 x input bytes + 4 radii + 20 dL/d(means2d, conic) [+12 dL/drgb])"),
     "blend bwd": ("blend_bwd, reduce_slots",
-                  "flops = 55 Q + 9 M; bytes = M (64 record + 4 slot + 36 slot grads) + 24 P + "
-                  "8 T + reduce: 36 M + 8 N + 36 N"),
+                  "flops = 55 Q + 9 M; bytes = M (4 gid + 64 record + 4 slot + 36 slot grads) + "
+                  "24 P + 8 T + reduce: 36 M + 8 N + 36 N"),
 }
 SIZES_DOC = ("N Gaussians, V visible (tiles > 0), M tile intersections, P pixels, T tiles, "
              "Q pixel-splat pairs = sum of n_contrib (each pixel's walk up to its last "
@@ -271,10 +271,10 @@ def kernel_roofline(n: int, size: int, repeat: int, peak: dict) -> dict:
         "scan": (2 * (N + V), 12 * (N + V)),
         "sort": (od + ot, bd + bt),
         "blend fwd": (F_PAIR_FWD * Q + 20 * N,
-                      N * (36 + opac_b + REC_B) + M * (4 + 3 * REC_B + REC_B) + 20 * P + 8 * T),
+                      N * (36 + opac_b + REC_B) + M * (4 + REC_B) + 20 * P + 8 * T),
         "project bwd": (2.5 * f_proj * N, N * (2 * in_b + 4 + 20 + (12 if sh else 0))),
         "blend bwd": (F_PAIR_BWD * Q + 9 * M,
-                      M * (REC_B + 4 + 36) + 24 * P + 8 * T + 36 * M + 44 * N),
+                      M * (4 + REC_B + 4 + 36) + 24 * P + 8 * T + 36 * M + 44 * N),
     }
     gflops_peak, gbs_peak = peak["fma"]["gflops"], peak["bandwidth"]["gbs"]
     ridge = gflops_peak / gbs_peak

@@ -117,7 +117,7 @@ class Layout:
 #: O: opacity; COL: colour; T: the bound on q = a dx^2 + 2 b dx dy + c dy^2 inside which the
 #: splat may reach ALPHA_MIN (< 0: reaches no pixel); YLO, YHI and XLO, XHI: the first and
 #: last pixel row and column it can reach; INVA: 1 / a, or 0 for a conic that is not
-#: positive definite; DET: a c - b^2 (common.h: splat_reach).
+#: positive definite; DET: a c - b^2 (blend_fwd.cl: splat_reach).
 SPLAT_RECORD = Layout("R", "REC", (
     ("MX", ()), ("MY", ()), ("A", ()), ("B", ()), ("C", ()), ("O", ()),
     ("COL", ("R", "G", "B")), ("T", ()), ("YLO", ()), ("YHI", ()), ("INVA", ()),

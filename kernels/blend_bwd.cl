@@ -8,7 +8,7 @@
  *   fixed order and stores the splat's gradient in its intersection slot. (With ROWS = TILE
  *   there is one item: it stores its sums directly.) No atomics: identical inputs give
  *   bitwise-identical gradients.
- *   in : srecs[m,REC], ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
+ *   in : recs[n,REC], gid[m], ranges, bg (as blend_fwd), final_T[H,W], n_contrib[H,W],
  *        dL/dimage[3,H,W], dL/dfinal_T[H,W], slots[m]
  *   out: grads[m, NG] per intersection slot: dmean2d(2) dconic(3) dopacity dcolor(3), at
  *        the offsets GSLOT_* (constants.py: GRAD_SLOTS). Every slot is written by its
@@ -103,8 +103,8 @@ inline void zero_tail(__global float *grads, __global const uint *slots, int sta
 }
 
 __kernel void blend_bwd(const int W, const int H, const int grid_x,
-                        __global const float *recs, __global const int *ranges,
-                        const float bg_r,
+                        __global const float *recs, __global const int *gid,
+                        __global const int *ranges, const float bg_r,
                         const float bg_g, const float bg_b, __global const float *final_T,
                         __global const int *n_contrib, __global const float *dimage,
                         __global const float *dfinal_T,
@@ -163,7 +163,7 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
             int k = kb - 1 - b;                 /* position in the tile's list */
             float gsum[NM];
             for (int q = 0; q < NM; ++q) gsum[q] = 0.f;
-            __global const float *rec = recs + (size_t)(start + k) * REC;
+            __global const float *rec = SPLAT_REC(recs, gid, start + k);
             int r0, r1;
             if (k < my_last && splat_rows(rec, py0, nrows, &r0, &r1)) {
                 uint cols = splat_cols(rec, x0, ncols);
@@ -211,7 +211,7 @@ __kernel void blend_bwd(const int W, const int H, const int grid_x,
             for (int q = 0; q < NM; ++q) s[q] = 0.f;
             for (int i = 0; i < NITEMS; ++i)
                 for (int q = 0; q < NM; ++q) s[q] += part[b][i][q];
-            __global const float *rec = recs + (size_t)(start + kb - 1 - b) * REC;
+            __global const float *rec = SPLAT_REC(recs, gid, start + kb - 1 - b);
             store_grad(grads + (size_t)slots[start + kb - 1 - b] * NG, s,
                        (float3)(rec[R_A], rec[R_B], rec[R_C]), rec[R_O]);
         }
@@ -268,7 +268,7 @@ __kernel void reduce_slots(const int n, __global const int *slot_offset,
  * state. Rows and row pairs as the header says. Same inputs, outputs and variants as
  * blend_bwd (ROWS does not apply). */
 __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
-                            __global const float *recs,
+                            __global const float *recs, __global const int *gid,
                             __global const int *ranges, const float bg_r, const float bg_g,
                             const float bg_b, __global const float *final_T,
                             __global const int *n_contrib, __global const float *dimage,
@@ -310,7 +310,8 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
     zero_tail(grads, slots, start, tile_last, end, 0, 1);
 
     for (int k = tile_last - 1; k >= 0; --k) {
-        __global const float *rec = recs + (size_t)(start + k) * REC;
+        __global const float *rec = SPLAT_REC(recs, gid, start + k);
+        if (k >= REC_AHEAD) PREFETCH_REC(recs, gid, start + k - REC_AHEAD);
         __global float *slot = grads + (size_t)slots[start + k] * NG;
         if (rec[R_T] < 0.0f) {                   /* reaches no pixel (splat_rows) */
             store_zero(slot);

@@ -1,10 +1,10 @@
 /* blend_fwd.cl -- stage 4: front-to-back alpha blending of each tile's depth-sorted splats.
  *
- * pack_splats   one work-item per Gaussian: recs[n,REC] (common.h), each splat's mean, conic,
- *   opacity, colour and reach (the rows and the bound inside which it can reach alpha >=
- *   1/255) in one record.
- * gather_recs   one work-item per sorted intersection: srecs[m,REC] = recs[gid[m]], so a
- *   tile's walk reads its splats in memory order. Shared with blend_bwd.
+ * pack_splats   global >= ceil(n / GLANES), local GLANES or any (lanes.h: 16 Gaussians per
+ *   work-item on a CPU, as vector lanes, else one): recs[n,REC] (common.h), each splat's
+ *   mean, conic, opacity, colour and reach (the rows and the bound inside which it can
+ *   reach alpha >= 1/255) in one record. The walks read a tile's records through gid
+ *   (common.h: SPLAT_REC), prefetched a few intersections ahead on CPUs.
  * blend_fwd     global (TILE / ROWS, num_tiles), local (TILE / ROWS, 1): one work-group per
  *   tile, each work-item owns ROWS consecutive rows of it (ROWS = TILE on CPUs: one item
  *   per tile walks the list once; ROWS = 1 on GPUs: sixteen items). No barriers. An item
@@ -12,8 +12,9 @@
  *   the splat can reach: splat order instead of pixel order, so the work follows the
  *   pixels each splat covers. The per-pixel rules are graphdeco's exactly (common.h:
  *   splat_alpha, the T_MIN stop without blending).
- *   in : srecs[m,REC] (gather_recs of pack_splats' records: means2d, conics, opacities --
- *        or the FIXED_OPACITY scalar -- and colors), ranges[num_tiles,2], bg
+ *   in : recs[n,REC] (pack_splats' records: means2d, conics, opacities -- or the
+ *        FIXED_OPACITY scalar -- and colors), gid[m] (the sorted intersections'
+ *        Gaussians), ranges[num_tiles,2], bg
  *   out: image[3,H,W] (C + T bg), final_T[H,W], n_contrib[H,W] (1 + the position in the
  *        tile's list of the last splat blended; 0 if none) -- the backward's starting points.
  *
@@ -28,8 +29,11 @@
  * exp16's ~28 dependent operations (no fma: contraction is off, so both passes round
  * alike), the power and the blend's selects, and for a pair the ten half-row loads and
  * stores. Half of each half-row's lanes are still idle for the avatar's ~4-column
- * candidates. Around it pack_splats and gather_recs (a 64-byte record per Gaussian and
- * per intersection): about a fifth of the group's time.
+ * candidates. Around it pack_splats (a 64-byte record per Gaussian: ~1.4 ms of the group's
+ * ~12 on that scene, was ~2.2 as one Gaussian per work-item, which PoCL ran one lane at a
+ * time, with a scalar log call). A copy of every record in sorted order (gather_recs, 64
+ * bytes written and read again per intersection, ~1.4 ms) is gone: the walk's indirect,
+ * prefetched reads cost less than it did.
  */
 #include "lanes.h"
 #include "blend_math.h"
@@ -106,18 +110,8 @@ __kernel void pack_splats(const int n, __global const float *means2d,
 #endif
 }
 
-/* One record per sorted intersection, so a tile's walk reads memory in order. */
-__kernel void gather_recs(const int m, __global const int *gid, __global const float *recs,
-                          __global float *out)
-{
-    int j = get_global_id(0);
-    if (j >= m) return;
-    __global const float16 *src = (__global const float16 *)recs;
-    ((__global float16 *)out)[j] = src[gid[j]];
-}
-
 __kernel void blend_fwd(const int W, const int H, const int grid_x,
-                        __global const float *recs,
+                        __global const float *recs, __global const int *gid,
                         __global const int *ranges, const float bg_r, const float bg_g,
                         const float bg_b, __global float *image, __global float *final_T,
                         __global int *n_contrib)
@@ -138,7 +132,7 @@ __kernel void blend_fwd(const int W, const int H, const int grid_x,
     for (int r = 0; r < ROWS; ++r) live[r] = r < nrows ? row_full : 0u;
 
     for (int j = start; j < end && rows_left > 0; ++j) {
-        __global const float *rec = recs + (size_t)j * REC;
+        __global const float *rec = SPLAT_REC(recs, gid, j);
         int r0, r1;
         if (!splat_rows(rec, py0, nrows, &r0, &r1)) continue;
         uint cols = splat_cols(rec, x0, ncols);
@@ -213,7 +207,7 @@ INLINE int blend_lanes(float16 *T, float16 *Cr, float16 *Cg, float16 *Cb, int16 
  * arithmetic is the same whichever layout carries it, so the bits are. Same rules, inputs
  * and outputs as blend_fwd. */
 __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
-                            __global const float *recs,
+                            __global const float *recs, __global const int *gid,
                             __global const int *ranges, const float bg_r, const float bg_g,
                             const float bg_b, __global float *image, __global float *final_T,
                             __global int *n_contrib)
@@ -235,7 +229,8 @@ __kernel void blend_fwd_vec(const int W, const int H, const int grid_x,
     const float16 win = (float16)(LANES.lo, LANES.lo);    /* 0..7, 0..7 */
 
     for (int j = start; j < end && any16(live); ++j) {
-        __global const float *rec = recs + (size_t)j * REC;
+        __global const float *rec = SPLAT_REC(recs, gid, j);
+        if (j + REC_AHEAD < end) PREFETCH_REC(recs, gid, j + REC_AHEAD);
         if (rec[R_T] < 0.0f) continue;           /* reaches no pixel (splat_rows) */
         /* the candidate columns of every row at once (live: rows inside the image); then
          * only the rows that have any */

@@ -112,7 +112,20 @@ inline void tile_block(int tile, int row0, int rows, int grid_x, int W, int H, i
 
 /* A splat as the blend reads it: one REC-float record per Gaussian (blend_fwd.cl:
  * pack_splats; slots R_* from constants.py's SPLAT_RECORD), so a tile's walk touches one
- * cache line per splat. */
+ * cache line per splat. The walks read the j-th sorted intersection's record through gid
+ * (SPLAT_REC), not a copy of every record in sorted order: on a CPU that copy (64 bytes
+ * written and read again per intersection) cost more than the walks' indirect reads, given
+ * that each walk prefetches the record REC_AHEAD intersections ahead of the one it blends
+ * (the records a tile reads are scattered, so the hardware's stream prefetcher sees no
+ * pattern: without it the forward walk was ~40% slower). On other devices PREFETCH_REC is
+ * nothing: a GPU hides the latency with its other work-groups. */
+#define SPLAT_REC(recs, gid, j) ((recs) + (size_t)(gid)[j] * REC)
+#define REC_AHEAD 4
+#if CLANG_BUILTINS
+#define PREFETCH_REC(recs, gid, j) __builtin_prefetch(SPLAT_REC(recs, gid, j))
+#else
+#define PREFETCH_REC(recs, gid, j) ((void)0)
+#endif
 
 /* Bits of the columns [lo, hi] (0 <= lo, hi < 32); 0 when lo > hi. */
 inline uint col_bits(int lo, int hi)

@@ -73,4 +73,4 @@ def test_kernel_constants_match_python():
         slots = sorted(s for name, _ in layout.fields
                        for s in range(layout.slice(name).start, layout.slice(name).stop))
         assert slots == list(range(layout.width)), layout.prefix
-    assert constants.SPLAT_RECORD.width == 16  # one 64-byte cache line (gather_recs: float16)
+    assert constants.SPLAT_RECORD.width == 16  # one 64-byte cache line (pack_splats: float16)

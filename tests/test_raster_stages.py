@@ -3,11 +3,16 @@ gradients, on the same inputs -- so a failure names the stage (gsplat's test lay
 
 from __future__ import annotations
 
+import numpy as np
+import pyopencl as cl
 import pytest
 import torch
 
 from gavatar_cl.backend import stages
 from gavatar_cl.cl import get_runtime
+from gavatar_cl.cl.bridge import Transfer
+from gavatar_cl.constants import ALPHA_MIN, SPLAT_RECORD
+from gavatar_cl.ops import blend as blend_ops
 from gavatar_cl.reference import blend as ref_blend
 from gavatar_cl.settings import RasterSettings
 from tests.helpers import U32, as_dtype, camera, random_scene, tol
@@ -114,6 +119,83 @@ def test_project_lanes_give_the_same_bits(case, monkeypatch):
         assert torch.equal(a.view(torch.int32), b.view(torch.int32))
 
 
+def _packed(means2d, conics, opacities, colors, fixed=None) -> np.ndarray:
+    """pack_splats' records [n, REC] for these inputs (kernels/blend_fwd.cl)."""
+    rt = get_runtime()
+    n = means2d.shape[0]
+    with Transfer(rt) as tr:
+        buf = blend_ops._pack(tr, means2d, conics, opacities, colors, fixed)
+    out = np.empty((n, SPLAT_RECORD.width), np.float32)
+    cl.enqueue_copy(rt.queue, out, buf)
+    return out
+
+
+@pytest.mark.parametrize("fixed", [None, 0.7])
+def test_pack_splats_records(fixed, monkeypatch):
+    """pack_splats takes 16 Gaussians per work-item on a CPU device and one elsewhere
+    (lanes.h): the same records bit for bit, a partly filled last work-item (n = 37)
+    included; and each record is what the blend's filters need: the inputs copied, DET = a c
+    - b^2 in float32, and for the three kinds of splat their reach -- none below ALPHA_MIN
+    (or a NaN opacity), every pixel of its tiles for a conic that is not positive definite,
+    else bounds around the mean no nearer than the ellipse q = t, t from the opacity."""
+    g = torch.Generator().manual_seed(2)
+    n = 37
+    m2d = torch.rand(n, 2, generator=g) * 40
+    a = torch.rand(n, generator=g) * 0.5 + 0.05
+    c = torch.rand(n, generator=g) * 0.5 + 0.05
+    b = (torch.rand(n, generator=g) - 0.5) * torch.sqrt(a * c)
+    con = torch.stack([a, b, c], 1)
+    opac = torch.rand(n, generator=g) * 0.9 + 0.05
+    col = torch.rand(n, 3, generator=g)
+    dim = [3, 20]                       # below ALPHA_MIN, and a NaN opacity
+    opac[dim] = torch.tensor([1e-3, float("nan")])
+    flat = [5, 21, 36]                  # a <= 0, det < 0, det = 0
+    con[flat] = torch.tensor([[-0.1, 0.0, 0.2], [0.1, 0.3, 0.1], [0.2, 0.2, 0.2]])
+    rt = get_runtime()
+    recs = {}
+    for cpu in (True, False):
+        monkeypatch.setattr(rt, "is_cpu", cpu)
+        recs[cpu] = _packed(m2d, con, opac, col, fixed)
+    assert np.array_equal(recs[True].view(np.int32), recs[False].view(np.int32))
+    r = {k: recs[True][:, SPLAT_RECORD.offset(k)] for k in
+         ("MX", "MY", "A", "B", "C", "O", "T", "YLO", "YHI", "INVA", "DET", "XLO", "XHI")}
+    for i, k in enumerate(("COL_R", "COL_G", "COL_B")):
+        r[k] = recs[True][:, SPLAT_RECORD.offset("COL") + i]
+    o = np.full(n, fixed, np.float32) if fixed is not None else opac.numpy()
+    for k, v in (("MX", m2d[:, 0]), ("MY", m2d[:, 1]), ("A", con[:, 0]), ("B", con[:, 1]),
+                 ("C", con[:, 2]), ("COL_R", col[:, 0]), ("COL_G", col[:, 1]),
+                 ("COL_B", col[:, 2])):
+        assert np.array_equal(r[k], v.numpy()), k
+    assert np.array_equal(r["O"], o, equal_nan=True)
+    ca, cb, cc = (con[:, i].numpy() for i in range(3))
+    assert np.array_equal(r["DET"], ca * cc - cb * cb)
+    lit = o >= ALPHA_MIN
+    if fixed is None:
+        assert not lit[dim].any()
+    pd = lit & (ca > 0) & (ca * cc - cb * cb > 0)
+    assert pd.sum() > n // 2 and (lit & ~pd).sum() == 3
+    empty = np.stack([r["T"], r["YLO"], r["YHI"], r["XLO"], r["XHI"], r["INVA"]], 1)
+    assert np.array_equal(empty[~lit], np.tile([-1, 1, 0, 1, 0, 0], ((~lit).sum(), 1)))
+    # t = 2 log(255 o) 1.01 + 0.01 (float32: a few units in the last place of log)
+    t64 = 2 * np.log(255 * o.astype(np.float64)) * 1.01 + 0.01
+    np.testing.assert_allclose(r["T"][lit], t64[lit], rtol=8 * U32, atol=8 * U32)
+    inf = np.array([-np.inf, np.inf, -np.inf, np.inf, 0], np.float32)
+    assert np.array_equal(empty[lit & ~pd][:, 1:], np.tile(inf, ((lit & ~pd).sum(), 1)))
+    # the ellipse q <= t spans |dy| <= sqrt(a t / det), |dx| <= sqrt(c t / det); the bounds
+    # are whole pixels, one further out each side
+    det = (ca * cc - cb * cb).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):   # the lanes outside pd
+        hy, hx = np.sqrt(ca * t64 / det), np.sqrt(cc * t64 / det)
+    mx, my = m2d[:, 0].numpy().astype(np.float64), m2d[:, 1].numpy().astype(np.float64)
+    for k, v in (("YLO", np.floor(my - hy) - 1), ("YHI", np.ceil(my + hy) + 1),
+                 ("XLO", np.floor(mx - hx) - 1), ("XHI", np.ceil(mx + hx) + 1)):
+        assert np.all(np.abs(r[k][pd] - v[pd]) <= 1), k   # a floor across a rounding
+        assert np.all(r[k][pd] == np.round(r[k][pd])), k
+    assert np.all(r["YLO"][pd] < my[pd] - hy[pd]) and np.all(r["YHI"][pd] > my[pd] + hy[pd])
+    assert np.all(r["XLO"][pd] < mx[pd] - hx[pd]) and np.all(r["XHI"][pd] > mx[pd] + hx[pd])
+    assert np.array_equal(r["INVA"][pd], np.float32(1) / ca[pd])
+
+
 def _binned(settings: RasterSettings, scene, dtype=torch.float64):
     s = as_dtype(scene, dtype)
     out = REF.project(s["means3D"], s["scales"], s["rotations"], s["cov3D_precomp"],
@@ -216,8 +298,6 @@ def check_blend(case, rows, monkeypatch, W=53, H=45, n=350):
 def test_portable_math_variant(rows, monkeypatch):
     """Kernels built without the clang builtins (what non-PoCL compilers get) pass the same
     stage comparisons."""
-    from gavatar_cl.cl import get_runtime
-
     monkeypatch.setitem(get_runtime().base_defines, "CLANG_BUILTINS", 0)
     test_project_matches_reference("aniso_sh3")
     test_blend_matches_reference("opacity", rows, monkeypatch)

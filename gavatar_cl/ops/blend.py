@@ -39,15 +39,15 @@ def _variant(rows: int) -> tuple[str, dict]:
     return ("_vec", {}) if rows == 0 else ("", {"ROWS": rows})
 
 
-def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
-    """Enqueue pack_splats (one record per Gaussian) and gather_recs (one per sorted
-    intersection); returns the latter's buffer, which the backward reuses. Both come from
-    the buffer pool: fresh memory of this size would cost milliseconds of page faults."""
+def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed):
+    """Enqueue pack_splats: one record per Gaussian, which the walks read through the
+    sorted intersections' gid (kernels/common.h: SPLAT_REC); returns its buffer, which the
+    backward reuses. It comes from the buffer pool: fresh memory of this size would cost
+    milliseconds of page faults."""
     rt = tr.rt
-    n, m = means2d.shape[0], binning.num_intersections
-    out = rt.alloc(4 * REC * m)
-    if n and m:
-        recs = rt.alloc(4 * REC * n)
+    n = means2d.shape[0]
+    recs = rt.alloc(4 * REC * n)
+    if n:
         lanes, gsize, lsize = lanes_launch(rt, n)
         k = rt.kernel("blend_fwd", "pack_splats",
                       {"FIXED_OPACITY": int(fixed is not None), "GLANES": lanes})
@@ -55,16 +55,14 @@ def _pack(tr: Transfer, means2d, conics, opacities, colors, fixed, binning):
                   tr.input(conics.detach()),
                   rt.dummy if fixed is not None else tr.input(opacities.detach()),
                   f32(fixed or 0.0), tr.input(colors.detach()), recs)
-        tr.launch_items("blend", rt.kernel("blend_fwd", "gather_recs"), m, i32(m),
-                  tr.input(binning.gid), recs, out)
-    return out
+    return recs
 
 
-def _common_args(tr: Transfer, srecs_buf, bg, binning, s):
+def _common_args(tr: Transfer, recs_buf, bg, binning, s):
     gx, _ = s.grid
     bg = bg.detach().to(torch.float64).tolist()
-    return [i32(s.image_width), i32(s.image_height), i32(gx), srecs_buf,
-            tr.input(binning.ranges), f32(bg[0]), f32(bg[1]), f32(bg[2])]
+    return [i32(s.image_width), i32(s.image_height), i32(gx), recs_buf,
+            tr.input(binning.gid), tr.input(binning.ranges), f32(bg[0]), f32(bg[1]), f32(bg[2])]
 
 
 class _Blend(torch.autograd.Function):
@@ -80,14 +78,14 @@ class _Blend(torch.autograd.Function):
         n = means2d.shape[0]
         rows = blend_rows(rt)
         with Transfer(rt) as tr:
-            srecs = _pack(tr, means2d, conics, opacities, colors, fixed, binning)
+            recs = _pack(tr, means2d, conics, opacities, colors, fixed)
             suffix, var = _variant(rows)
             tr.launch("blend", rt.kernel("blend_fwd", "blend_fwd" + suffix, var),
                       *_launch_shape(rows, settings),
-                      *_common_args(tr, srecs, bg, binning, settings),
+                      *_common_args(tr, recs, bg, binning, settings),
                       tr.output(image), tr.output(final_T), tr.output(n_contrib))
         ctx.binning, ctx.settings, ctx.rows = binning, settings, rows
-        ctx.n, ctx.srecs = n, srecs  # a pooled device buffer, back to the pool with ctx
+        ctx.n, ctx.recs = n, recs  # a pooled device buffer, back to the pool with ctx
         ctx.save_for_backward(bg, final_T, n_contrib)
         ctx.mark_non_differentiable(n_contrib)
         # an output without a gradient arrives as None (host_zeros below), not as zeros
@@ -130,7 +128,7 @@ class _Blend(torch.autograd.Function):
             tr.launch("backward", rt.kernel("blend_bwd", "blend_bwd" + suffix,
                                             {**var, **rows_var}),
                       *_launch_shape(ctx.rows, s),
-                      *_common_args(tr, ctx.srecs, bg, b, s),
+                      *_common_args(tr, ctx.recs, bg, b, s),
                       tr.input(final_T), tr.input(n_contrib),
                       tr.input(g_image.contiguous()), tr.input(g_T.contiguous()),
                       tr.input(b.slots), slot_grads)
