@@ -34,21 +34,27 @@
  * The lane kernel takes a splat's candidate columns on all sixteen rows at once as bits
  * (common.h: splat_row_bits16, cut to the rows with a pixel whose last contributor lies
  * past the splat), visits only the rows that have any, in order, and puts two consecutive
- * rows whose candidates fit in eight columns each into one float16; their terms go back
- * to the column lanes of the sums (PERMUTE16), the first row's before the second's: the
- * same additions in the same order. Lanes with alpha = 0 leave every state and sum as it
- * was -- T times 1 / (1 - 0) = 1, accd + 0 dd, sums + 0 (a sum that starts at +0 is never
- * -0) -- for finite dL/dimage, so a half row with no candidate costs nothing but lanes.
+ * rows whose candidates fit in eight columns each into one float16. Its terms are added
+ * into the lane sums as they lie (a lane's sum then mixes columns, which the per-splat sum
+ * over the lanes does not mind): the order of a splat's additions depends on which rows
+ * were paired, which the inputs decide, so the gradients stay bitwise deterministic but
+ * are not an unpaired walk's to the last bit (within rounding: ~1e-7 of the largest
+ * gradient on the bench scenes; putting the terms back to their columns cost 18 permutes
+ * and 18 selects a pair, ~15 % of the kernel). Lanes with alpha = 0 leave every state and
+ * sum as it was -- T times 1 / (1 - 0) = 1, accd + 0 dd, sums + 0 (a sum that starts at
+ * +0 is never -0) -- for finite dL/dimage, so a half row with no candidate costs nothing
+ * but lanes.
  * On the avatar scene of bench/peak.py: 249k pairs and 139k whole rows (83k of them narrow
  * rows left without a narrow neighbour), for 638k (splat, row) pairs with a candidate.
  *
  * What limits it now (PoCL on this CPU, the avatar scene of bench/peak.py): vector
- * arithmetic per float16 of work, ~110 operations for a wide row and ~160 for a pair --
+ * arithmetic per float16 of work, ~110 operations for a wide row and ~120 for a pair --
  * the forward's alpha (exp16's ~28 dependent operations), one division (vdivps, ~10
- * cycles' throughput), the six moments and three colour sums, and for a pair 18 permutes
- * and 18 additions to put the terms back; then per visited splat splat_row_bits16 and
- * the per-splat tail: the lane reduction (hsum16x8) and the slot write (a scattered
- * 36-byte store per intersection), and reduce_slots' gather of each Gaussian's slots. On
+ * cycles' throughput; an rcp14 + Newton step measured no faster), the six moments and
+ * three colour sums, and for a pair the ten half-row loads; then per visited splat
+ * splat_row_bits16 and the per-splat tail: the lane reduction (hsum16x8) and the slot
+ * write (a scattered 36-byte store per intersection; stores in sorted order measured no
+ * faster), and reduce_slots' gather of each Gaussian's slots. On
  * GPUs (ROWS = 1) the local-memory partials (TILE x NITEMS x NM floats) and the two
  * barriers per batch of TILE splats.
  *
@@ -375,27 +381,16 @@ __kernel void blend_bwd_vec(const int W, const int H, const int grid_x,
                     float16 vt = (float16)(LD8F(tb + pa), LD8F(tb + pb));
                     float16 inv = BWD_RECIP_1MA(alpha);
                     t = t * inv;
-                    float16 h[NM];                   /* this pair's terms */
-                    #pragma unroll
-                    for (int q = 0; q < NM; ++q) h[q] = (float16)(0.f);
-                    BWD_ADD_COLOR_GRAD(h, FWD_WEIGHT(t, alpha), vr, vg, vb);
+                    BWD_ADD_COLOR_GRAD(g, FWD_WEIGHT(t, alpha), vr, vg, vb);
                     float16 dd = BWD_COL_DOT(col, vr, vg, vb);
                     float16 dL_da = BWD_DL_DALPHA(dd, ac, t, vt * inv);
                     ac = BWD_BEHIND(ac, alpha, dd);
 #if EXACT_ALPHA_GRAD
                     use &= ~BWD_CAPPED(o, G);
 #endif
-                    BWD_ADD_MOMENTS(float16, h, sel16((float16)(0.f), G * dL_da, use), dx, dy);
+                    BWD_ADD_MOMENTS(float16, g, sel16((float16)(0.f), G * dL_da, use), dx, dy);
                     ST8F(t.lo, T + pa); ST8F(t.hi, T + pb);
                     ST8F(ac.lo, accd + pa); ST8F(ac.hi, accd + pb);
-                    /* row r's terms to columns s.., then row rn's to sn.. */
-                    const int16 ia = ILANES - s, ib = ILANES - sn + 8;
-                    const int16 ma = (ia >= 0) & (ia < 8), mb = (ib >= 8) & (ib < 16);
-                    #pragma unroll
-                    for (int q = 0; q < NM; ++q) {
-                        g[q] += sel16((float16)(0.f), PERMUTE16(h[q], ia), ma);
-                        g[q] += sel16((float16)(0.f), PERMUTE16(h[q], ib), mb);
-                    }
                 }
                 if (!rows) break;
                 r = LOW_BIT(rows);

@@ -276,14 +276,6 @@ inline int OR16(int16 m)
 #define LD8F_GLOBAL(p) vload8(0, p)
 #endif
 
-/* v's lanes picked by idx (lanes 0..15): AVX-512's one-instruction permute where the
- * compiler targets it, else OpenCL's shuffle */
-#if CLANG_BUILTINS && defined(__AVX512F__)
-#define PERMUTE16(v, idx) __builtin_ia32_permvarsf512((v), (idx))
-#else
-#define PERMUTE16(v, idx) shuffle((v), as_uint16(idx) & 15u)
-#endif
-
 /* A vector of per-row bits, read one row at a time: on AVX-512 a permute from the register
  * (a store and narrow reloads would wait on store forwarding every splat), else a private
  * array. ROW_BITS(name); ROW_BITS_SET(name, v); ROW_BITS_GET(name, r). */
