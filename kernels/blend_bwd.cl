@@ -38,7 +38,7 @@
  * into the lane sums as they lie (a lane's sum then mixes columns, which the per-splat sum
  * over the lanes does not mind): the order of a splat's additions depends on which rows
  * were paired, which the inputs decide, so the gradients stay bitwise deterministic but
- * are not an unpaired walk's to the last bit (within rounding: ~1e-7 of the largest
+ * are not an unpaired walk's to the last bit (within rounding: up to ~1e-6 of the largest
  * gradient on the bench scenes; putting the terms back to their columns cost 18 permutes
  * and 18 selects a pair, ~15 % of the kernel). Lanes with alpha = 0 leave every state and
  * sum as it was -- T times 1 / (1 - 0) = 1, accd + 0 dd, sums + 0 (a sum that starts at
