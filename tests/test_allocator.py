@@ -3,6 +3,7 @@ reused instead of faulted in again."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -31,22 +32,28 @@ CHURN = textwrap.dedent("""
 """)
 
 
-def _faults(mode: str) -> int:
+def _faults(mode: str, **env: str) -> int:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     res = subprocess.run([sys.executable, "-c", CHURN, mode], capture_output=True, text=True,
-                         timeout=120)
+                         timeout=120, env={**clean, **env})
     assert res.returncode == 0, res.stderr[-2000:]
     return int(res.stdout.split()[-1])
 
 
 @glibc
 def test_freed_blocks_are_reused_not_faulted_in_again():
-    """Each 5 MB block is 1282 pages: freed and allocated again 600 times, glibc's default
-    faults them in again each time the dynamic threshold is passed or the heap trimmed;
-    with the thresholds fixed the same pages come back. The bound: under a tenth of the
-    pages touched (600 x 1282) against more than that by default."""
+    """Each 5 MB block is 1282 pages, freed and allocated again 600 times: with the
+    thresholds fixed the same pages come back. Both processes start from glibc's initial
+    128 KiB mmap threshold, held (MALLOC_MMAP_THRESHOLD_), under which every block is mapped
+    and unmapped: the churn faults unless keep_freed_memory's settings replace it. The bound:
+    under a tenth of the pages touched (600 x 1282) with them, more without. glibc's dynamic
+    threshold is not the baseline: whether it has risen past 5 MB and the trim threshold past
+    the churn's 100 MB by then depends on the process's earlier frees (most runs here
+    faulted 768030 pages, some none), so it could hide a policy that does nothing."""
     touched = 600 * (10253 * 128 * 4 // 4096)
-    kept, default = _faults("keep"), _faults("default")
-    assert kept < touched / 10 < default, (kept, default)
+    small = {"MALLOC_MMAP_THRESHOLD_": "131072"}
+    kept, mapped = _faults("keep", **small), _faults("default", **small)
+    assert kept < touched / 10 < mapped, (kept, mapped)
 
 
 def test_the_policy_is_applied_once(monkeypatch):
