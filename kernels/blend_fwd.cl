@@ -94,20 +94,7 @@ __kernel void pack_splats(const int n, __global const float *means2d,
     f[R_DET] = a * c - b * b;
     splat_reach(a, c, f[R_DET], o, mx, my, &f[R_T], &f[R_YLO], &f[R_YHI], &f[R_XLO],
                 &f[R_XHI], &f[R_INVA]);
-#if GLANES == 16
-    /* lane k's record is row k of the transpose of f: one 64-byte store each */
-    float rec[GLANES * REC];
-    for (int q = 0; q < REC; ++q) {
-        float t[GLANES];
-        ST16F(f[q], t);
-        for (int k = 0; k < GLANES; ++k) rec[k * REC + q] = t[k];
-    }
-    const int m = imin(GLANES, n - i0);
-    for (int k = 0; k < m; ++k)
-        ((__global float16 *)recs)[i0 + k] = LD16F(rec + k * REC);
-#else
-    for (int q = 0; q < REC; ++q) recs[(size_t)i0 * REC + q] = f[q];
-#endif
+    for (int q = 0; q < REC; ++q) scatter(f[q], recs, REC, q, i0, n);
 }
 
 __kernel void blend_fwd(const int W, const int H, const int grid_x,
